@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m f3rm_drake.bench NAME [options]`` prints measured numbers."""

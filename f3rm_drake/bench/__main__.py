@@ -1,0 +1,28 @@
+"""``python -m f3rm_drake.bench {scan,teachers,field,grasp,trial,all} [args]``.
+
+Each benchmark module in this package defines ``main(argv) -> int`` and prints
+its numbers (wall time, throughput, peak memory) as a table.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHES = ["scan", "teachers", "field", "grasp", "trial"]
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES + ["all"]:
+        print(__doc__)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    names = BENCHES if argv[0] == "all" else [argv[0]]
+    rc = 0
+    for name in names:
+        print(f"== bench {name} ==", flush=True)
+        rc |= importlib.import_module(f"f3rm_drake.bench.{name}").main(argv[1:])
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

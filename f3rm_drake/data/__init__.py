@@ -1,0 +1,1 @@
+"""On-disk formats: scans (nerfstudio ``transforms.json``) and their ground truth."""

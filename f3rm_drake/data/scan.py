@@ -1,0 +1,277 @@
+"""Scan datasets in nerfstudio format, with F3RM-Drake extensions.
+
+Layout of a scan directory (format version 1)::
+
+    transforms.json        nerfstudio camera file (see below)
+    images/frame_00000.png RGB, 8-bit
+    depth/frame_00000.png  depth, 16-bit unsigned, millimetres, 0 = no return
+    labels/frame_00000.png render labels, 16-bit unsigned (ids in ground_truth.json)
+    ground_truth.json      simulation ground truth (optional for real scans)
+    features/              teacher feature caches (written by ``f3rm-drake features``)
+
+``transforms.json`` holds shared pinhole intrinsics (``fl_x, fl_y, cx, cy,
+w, h``, ``camera_model: OPENCV``) and ``frames``, each with ``file_path``,
+``transform_matrix`` (camera-to-world, OpenGL convention, as nerfstudio) and
+optionally ``depth_file_path`` and ``label_file_path``. Extra keys:
+``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``f3rm_drake_version``
+and ``world_from_nerf`` (4x4; maps the nerfstudio world to the robot base
+frame W; identity for simulated scans, supply it for real scans).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from f3rm_drake.frames import is_rigid_transform, opencv_to_opengl, opengl_to_opencv
+from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
+
+FORMAT_VERSION = 1
+TRANSFORMS = "transforms.json"
+GROUND_TRUTH = "ground_truth.json"
+DEPTH_SCALE = 0.001  # metres per unit in 16-bit depth PNGs
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels (pixel centres at integer + 0.5)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_y: float) -> "CameraIntrinsics":
+        """Intrinsics with a vertical field of view ``fov_y`` (radians), centred."""
+        f = 0.5 * height / np.tan(0.5 * fov_y)
+        return cls(width, height, f, f, width / 2.0, height / 2.0)
+
+    def scaled(self, width: int, height: int) -> "CameraIntrinsics":
+        """The same camera resampled to ``width`` x ``height`` pixels."""
+        sx, sy = width / self.width, height / self.height
+        return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+
+
+@dataclasses.dataclass
+class Frame:
+    """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base."""
+
+    image_path: Path
+    X_WC: np.ndarray
+    depth_path: Path | None = None
+    label_path: Path | None = None
+
+
+class ScanDataset:
+    """A posed image set read from a scan directory (``ScanDataset.load``)."""
+
+    def __init__(
+        self,
+        root: Path,
+        intrinsics: CameraIntrinsics,
+        frames: list[Frame],
+        depth_scale: float = DEPTH_SCALE,
+        ground_truth: dict[str, Any] | None = None,
+    ) -> None:
+        self.root = Path(root)
+        self.intrinsics = intrinsics
+        self.frames = frames
+        self.depth_scale = depth_scale
+        self.ground_truth = ground_truth
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self.frames) and all(f.depth_path is not None for f in self.frames)
+
+    @property
+    def has_labels(self) -> bool:
+        return bool(self.frames) and all(f.label_path is not None for f in self.frames)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) camera-to-world poses, OpenCV convention."""
+        return np.stack([f.X_WC for f in self.frames])
+
+    @classmethod
+    def load(cls, root: str | Path) -> "ScanDataset":
+        """Reads and checks ``root/transforms.json``; raises ValueError on bad content."""
+        root = Path(root)
+        meta = read_json(root / TRANSFORMS, "scan transforms file")
+        try:
+            intr = CameraIntrinsics(
+                int(meta["w"]), int(meta["h"]), float(meta["fl_x"]), float(meta["fl_y"]),
+                float(meta["cx"]), float(meta["cy"]),
+            )
+        except KeyError as e:
+            raise ValueError(f"{root / TRANSFORMS}: missing intrinsics key {e}") from e
+        world_from_nerf = np.asarray(meta.get("world_from_nerf", np.eye(4)), dtype=float)
+        if not is_rigid_transform(world_from_nerf):
+            raise ValueError(f"{root / TRANSFORMS}: world_from_nerf is not a rigid 4x4 transform")
+        raw_frames = meta.get("frames") or []
+        if not raw_frames:
+            raise ValueError(f"{root / TRANSFORMS}: no frames")
+        frames = []
+        for i, fr in enumerate(raw_frames):
+            for key in ("w", "h"):
+                if key in fr and int(fr[key]) != getattr(intr, "width" if key == "w" else "height"):
+                    raise ValueError(f"frame {i}: per-frame image size differs from the dataset's; "
+                                     "all images of a scan must have one size")
+            X_nerf = np.asarray(fr.get("transform_matrix"), dtype=float)
+            if X_nerf.shape == (3, 4):
+                X_nerf = np.vstack([X_nerf, [0, 0, 0, 1]])
+            if not is_rigid_transform(X_nerf, tol=1e-3):
+                raise ValueError(f"frame {i} ({fr.get('file_path')}): transform_matrix is not a "
+                                 "finite rigid 4x4 transform")
+            X_WC = opengl_to_opencv(world_from_nerf @ X_nerf)
+            paths = {}
+            for key in ("file_path", "depth_file_path", "label_file_path"):
+                if fr.get(key) is None:
+                    paths[key] = None
+                    continue
+                p = root / fr[key]
+                if not p.is_file():
+                    raise FileNotFoundError(f"frame {i}: {key} {p} does not exist")
+                paths[key] = p
+            if paths["file_path"] is None:
+                raise ValueError(f"frame {i}: no file_path")
+            frames.append(Frame(paths["file_path"], X_WC, paths["depth_file_path"], paths["label_file_path"]))
+        gt_path = root / GROUND_TRUTH
+        gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
+        return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt)
+
+    def load_image(self, i: int) -> np.ndarray:
+        """RGB image ``i`` as (H, W, 3) uint8."""
+        img = cv2.imread(str(self.frames[i].image_path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"cannot read image {self.frames[i].image_path}")
+        self._check_size(img, self.frames[i].image_path)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def load_depth(self, i: int) -> np.ndarray:
+        """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return."""
+        path = self.frames[i].depth_path
+        if path is None:
+            raise ValueError(f"scan {self.root} has no depth for frame {i}")
+        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise ValueError(f"cannot read depth {path}")
+        self._check_size(d, path)
+        return d.astype(np.float32) * self.depth_scale
+
+    def load_labels(self, i: int) -> np.ndarray:
+        """Label image ``i`` as (H, W) int32 ids (see ``ground_truth['labels']``)."""
+        path = self.frames[i].label_path
+        if path is None:
+            raise ValueError(f"scan {self.root} has no label images")
+        lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if lab is None:
+            raise ValueError(f"cannot read labels {path}")
+        self._check_size(lab, path)
+        return lab.astype(np.int32)
+
+    def validate_images(self) -> None:
+        """Reads every image once and fails with a clear message on a size mismatch."""
+        for i in range(len(self)):
+            self.load_image(i)
+            if self.frames[i].depth_path is not None:
+                self.load_depth(i)
+
+    def _check_size(self, img: np.ndarray, path: Path) -> None:
+        h, w = img.shape[:2]
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say "
+                             f"{self.intrinsics.width}x{self.intrinsics.height}")
+
+
+class ScanWriter:
+    """Streams frames into a scan directory that appears only when complete.
+
+    Use as a context manager; on an exception nothing is left at ``out``::
+
+        with ScanWriter(out, intrinsics) as w:
+            w.add_frame(rgb, X_WC, depth_m=depth, labels=labels)
+            w.ground_truth = {...}
+    """
+
+    def __init__(self, out: str | Path, intrinsics: CameraIntrinsics, overwrite: bool = False) -> None:
+        self.out = Path(out)
+        self.intrinsics = intrinsics
+        self.overwrite = overwrite
+        self.ground_truth: dict[str, Any] | None = None
+        self._frames: list[dict[str, Any]] = []
+        self._ctx = None
+        self._tmp: Path | None = None
+
+    def __enter__(self) -> "ScanWriter":
+        self._ctx = atomic_directory(self.out, overwrite=self.overwrite)
+        self._tmp = self._ctx.__enter__()
+        for sub in ("images", "depth", "labels"):
+            (self._tmp / sub).mkdir()
+        return self
+
+    def add_frame(self, rgb: np.ndarray, X_WC: np.ndarray, depth_m: np.ndarray | None = None,
+                  labels: np.ndarray | None = None) -> None:
+        """Writes one view. ``rgb`` (H, W, 3) uint8, ``X_WC`` OpenCV camera-to-world."""
+        assert self._tmp is not None, "use ScanWriter as a context manager"
+        h, w = rgb.shape[:2]
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(f"frame is {w}x{h}, intrinsics say {self.intrinsics.width}x{self.intrinsics.height}")
+        if not is_rigid_transform(X_WC, tol=1e-3):
+            raise ValueError("X_WC is not a finite rigid transform")
+        name = f"frame_{len(self._frames):05d}.png"
+        entry: dict[str, Any] = {"file_path": f"images/{name}",
+                                 "transform_matrix": opencv_to_opengl(X_WC).tolist()}
+        cv2.imwrite(str(self._tmp / "images" / name), cv2.cvtColor(np.ascontiguousarray(rgb[..., :3]), cv2.COLOR_RGB2BGR))
+        if depth_m is not None:
+            d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+            d_mm = np.clip(np.round(d / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+            cv2.imwrite(str(self._tmp / "depth" / name), d_mm)
+            entry["depth_file_path"] = f"depth/{name}"
+        if labels is not None:
+            cv2.imwrite(str(self._tmp / "labels" / name), np.asarray(labels).astype(np.uint16))
+            entry["label_file_path"] = f"labels/{name}"
+        self._frames.append(entry)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        assert self._ctx is not None and self._tmp is not None
+        if exc_type is None:
+            try:
+                if not self._frames:
+                    raise ValueError("a scan needs at least one frame")
+                intr = self.intrinsics
+                atomic_write_json(self._tmp / TRANSFORMS, {
+                    "f3rm_drake_version": FORMAT_VERSION,
+                    "camera_model": "OPENCV",
+                    "w": intr.width, "h": intr.height,
+                    "fl_x": intr.fx, "fl_y": intr.fy, "cx": intr.cx, "cy": intr.cy,
+                    "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+                    "depth_unit_scale_factor": DEPTH_SCALE,
+                    "world_from_nerf": np.eye(4).tolist(),
+                    "frames": self._frames,
+                })
+                if self.ground_truth is not None:
+                    atomic_write_json(self._tmp / GROUND_TRUTH, self.ground_truth)
+            except BaseException as e:
+                self._ctx.__exit__(type(e), e, e.__traceback__)
+                raise
+        return bool(self._ctx.__exit__(exc_type, exc, tb))

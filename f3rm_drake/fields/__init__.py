@@ -1,0 +1,1 @@
+"""Feature fields: density, colour and distilled teacher features over 3D space."""
