@@ -26,10 +26,12 @@ from pydrake.multibody.tree import ModelInstanceIndex
 
 from f3rm_drake.systems.drake_models import ENV_VAR, PANDA_URL, make_parser
 
-#: Render label of the table top (scene objects use labels from 10 up).
-TABLE_LABEL = 1
-#: Render label of every robot geometry (arm, hand, selfie stick, camera).
-ROBOT_LABEL = 2
+#: Render labels (saved in scan label images): 0 background, 50 table top,
+#: 60 robot (arm, hand, selfie stick, camera), 100 and up scene object parts.
+BACKGROUND_LABEL = 0
+TABLE_LABEL = 50
+ROBOT_LABEL = 60
+FIRST_OBJECT_LABEL = 100
 #: Table extent in W: the top face is z = 0.
 TABLE_MIN = np.array([-0.35, -0.75, -0.05])
 TABLE_MAX = np.array([1.05, 0.75, 0.0])
