@@ -1,0 +1,500 @@
+"""Executes ranked grasp / place poses on the simulated Panda and judges them
+from the physics (paper Sec. 4, App. E "Grasp Execution").
+
+For each ranked X_WG in order: pre-grasp (``pregrasp_distance`` back along the
+approach), grasp and lift configurations by IK with collision constraints, a
+collision-free path (RRT-Connect), Toppra timing; the first pose with a full
+plan is executed: approach, close, lift, hold. Success is read from the
+simulation afterwards: the target rose and is still between the fingers, and
+for part tasks the fingers touch the intended part. Place trials (cup on
+rack) carry the held cup to the place pose, release it, and check that it
+rests on the rack.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from pydrake.geometry import Meshcat, QueryObject
+from pydrake.math import RigidTransform
+from pydrake.trajectories import PiecewisePolynomial
+
+from f3rm_drake.io import read_json
+from f3rm_drake.systems.controllers import (
+    ARM_DOFS,
+    BIN_CENTER,
+    BIN_SIZE,
+    FINGER_BODIES,
+    FINGER_OPEN,
+    ObjectAdder,
+    Station,
+    StationConfig,
+    build_station,
+)
+from f3rm_drake.systems.planning import (
+    PlanningConfig,
+    ScenePlanner,
+    body_key,
+    free_bodies,
+    gripper_offset,
+    lifted,
+)
+
+#: Reasons a trial fails, in the order the pipeline can hit them.
+FAILURE_REASONS = ("no candidate", "no plan", "missed", "slipped", "wrong part", "wrong object")
+#: Part tasks: the part of the target the fingers must touch.
+TASK_PARTS = {"mug_lip": "lip", "mug_handle": "handle", "caterpillar_ear": "ear",
+              "screwdriver_handle": "handle"}
+PLACE_TASKS = ("cup_on_rack",)
+#: Finger command when closing: a little past closed, so the hand squeezes.
+FINGER_SQUEEZE = -0.01
+
+
+@dataclasses.dataclass
+class ExecutionConfig:
+    """Trial settings (station, planning, timings in simulated seconds)."""
+
+    station: StationConfig = dataclasses.field(default_factory=StationConfig)
+    planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
+    #: Ranked poses tried for a feasible plan before giving up.
+    max_candidates: int = 10
+    close_time: float = 0.5
+    settle_time: float = 0.3
+    hold_time: float = 2.0
+    #: Rest time after a release before a place is judged.
+    release_time: float = 2.0
+    #: The target must rise by this fraction of the lift height.
+    lift_fraction: float = 0.5
+    #: A contact on the mug body counts as the lip within this distance below the rim.
+    lip_depth: float = 0.03
+    #: Objects within this distance of the grasp point may touch the hand on approach.
+    grasp_contact_radius: float = 0.03
+
+
+@dataclasses.dataclass
+class TrialOutcome:
+    """Result of one executed trial (JSON-able through ``to_json``)."""
+
+    success: bool
+    reason: str
+    task: str
+    target: str | None
+    #: Index in the ranked list of the executed pose (None when none was feasible).
+    executed_index: int | None = None
+    X_WG: list | None = None
+    #: Why each earlier candidate was skipped.
+    skipped: list[dict] = dataclasses.field(default_factory=list)
+    #: Height change of every object (m) at the end of the trial.
+    rise: dict[str, float] = dataclasses.field(default_factory=dict)
+    held_objects: list[str] = dataclasses.field(default_factory=list)
+    touched_parts: list[str] = dataclasses.field(default_factory=list)
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class TrialScene:
+    """What a trial needs to know about a scene: how to add its objects and its ground truth."""
+
+    add_objects: ObjectAdder
+    ground_truth: dict
+
+    @classmethod
+    def from_directory(cls, path: str | Path) -> "TrialScene":
+        """A scan directory (``ground_truth.json`` + ``scene/``) or a scene directory (``scene.json``)."""
+        from f3rm_drake.systems.world import add_scene  # owner A
+
+        path = Path(path)
+        if (path / "ground_truth.json").is_file():
+            ground_truth = read_json(path / "ground_truth.json", "scan ground truth")
+            scene_dir = path / ground_truth.get("scene", {}).get("directory", "scene")
+        elif (path / "scene.json").is_file():
+            ground_truth, scene_dir = read_json(path / "scene.json", "scene description"), path
+        else:
+            raise FileNotFoundError(
+                f"{path} is neither a scan (no ground_truth.json) nor a scene directory (no scene.json)")
+        return cls(lambda plant, parser: add_scene(plant, parser, scene_dir), ground_truth)
+
+    def object(self, name: str) -> dict:
+        for obj in self.ground_truth["objects"]:
+            if obj["name"] == name:
+                return obj
+        raise ValueError(f"no object named {name!r} in the scene (have "
+                         f"{[o['name'] for o in self.ground_truth['objects']]})")
+
+    def target(self) -> str | None:
+        """Name of the scene's task target object (role "target"), if any."""
+        return next((o["name"] for o in self.ground_truth["objects"] if o.get("role") == "target"), None)
+
+
+@dataclasses.dataclass
+class Contact:
+    """One contact between a finger and a scene body."""
+
+    finger: str
+    object: str
+    geometry: str
+    p_W: np.ndarray
+
+
+class Trial:
+    """A station on one scene; runs grasp / place / bin-drop trials in a row."""
+
+    def __init__(self, scene: TrialScene, config: ExecutionConfig | None = None,
+                 meshcat: Meshcat | None = None) -> None:
+        self.scene = scene
+        self.config = config or ExecutionConfig()
+        self.meshcat = meshcat
+        self.station: Station = build_station(scene.add_objects, self.config.station, meshcat)
+        plant = self.station.plant
+        self._object_of_body = {}
+        for name, instance in self.station.objects.items():
+            for b in plant.GetBodyIndices(instance):
+                self._object_of_body[b] = name
+        self._finger_bodies = {plant.GetBodyByName(n, self.station.world.panda).index(): n
+                               for n in FINGER_BODIES}
+        self.station.advance_to(self.config.settle_time)
+
+    # -- state of the simulation ----------------------------------------------
+    def object_poses(self) -> dict[str, RigidTransform]:
+        """Current pose of every object's free (root) body, keyed by object name."""
+        plant, ctx = self.station.plant, self.station.plant_context
+        out = {}
+        for name, instance in self.station.objects.items():
+            bodies = free_bodies(plant, instance) or [plant.get_body(plant.GetBodyIndices(instance)[0])]
+            out[name] = plant.EvalBodyPoseInWorld(ctx, bodies[0])
+        return out
+
+    def _body_poses(self) -> dict[str, RigidTransform]:
+        plant, ctx = self.station.plant, self.station.plant_context
+        return {body_key(plant, b): plant.EvalBodyPoseInWorld(ctx, b)
+                for inst in self.station.objects.values() for b in free_bodies(plant, inst)}
+
+    def finger_contacts(self) -> list[Contact]:
+        """Contacts between the fingers and scene objects right now."""
+        station = self.station
+        results = station.diagram.GetOutputPort("contact_results").Eval(station.context)
+        inspector = station.scene_graph.model_inspector()
+        plant = station.plant
+        pairs = []
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pp = info.point_pair()
+            pairs.append((pp.id_A, pp.id_B, info.contact_point()))
+        for i in range(results.num_hydroelastic_contacts()):
+            surface = results.hydroelastic_contact_info(i).contact_surface()
+            pairs.append((surface.id_M(), surface.id_N(), surface.centroid()))
+        out = []
+        for a, b, p in pairs:
+            for f_id, o_id in ((a, b), (b, a)):
+                f_body = plant.GetBodyFromFrameId(inspector.GetFrameId(f_id)).index()
+                o_body = plant.GetBodyFromFrameId(inspector.GetFrameId(o_id)).index()
+                if f_body in self._finger_bodies and o_body in self._object_of_body:
+                    out.append(Contact(self._finger_bodies[f_body], self._object_of_body[o_body],
+                                       inspector.GetName(o_id), np.asarray(p)))
+        return out
+
+    def contacts_between(self, name_a: str, exclude_fingers: bool = True) -> set[str]:
+        """Names of what object ``name_a`` touches ("table", other objects, "robot")."""
+        station = self.station
+        results = station.diagram.GetOutputPort("contact_results").Eval(station.context)
+        inspector = station.scene_graph.model_inspector()
+        plant = station.plant
+        ids = [(results.point_pair_contact_info(i).point_pair().id_A,
+                results.point_pair_contact_info(i).point_pair().id_B)
+               for i in range(results.num_point_pair_contacts())]
+        ids += [(results.hydroelastic_contact_info(i).contact_surface().id_M(),
+                 results.hydroelastic_contact_info(i).contact_surface().id_N())
+                for i in range(results.num_hydroelastic_contacts())]
+        touched = set()
+        for a, b in ids:
+            bodies = [plant.GetBodyFromFrameId(inspector.GetFrameId(g)) for g in (a, b)]
+            names = [self._object_of_body.get(body.index()) or
+                     ("robot" if body.model_instance() == station.world.panda else
+                      plant.GetModelInstanceName(body.model_instance())) for body in bodies]
+            if name_a in names:
+                other = names[1] if names[0] == name_a else names[0]
+                if not (exclude_fingers and other == "robot"):
+                    touched.add(other)
+        return touched
+
+    # -- planning ---------------------------------------------------------------
+    def planner(self) -> ScenePlanner:
+        """A planner on the scene as it is now (objects welded where they lie)."""
+        return ScenePlanner(self.scene.add_objects, self._body_poses(), self.config.planning)
+
+    def objects_near(self, planner: ScenePlanner, p_W: np.ndarray) -> list[str]:
+        """Objects with collision geometry within ``grasp_contact_radius`` of ``p_W``."""
+        sg = planner.diagram.scene_graph()
+        sg_context = sg.GetMyContextFromRoot(planner._context)
+        query: QueryObject = sg.get_query_output_port().Eval(sg_context)
+        inspector = query.inspector()
+        near = set()
+        for d in query.ComputeSignedDistanceToPoint(p_W, self.config.grasp_contact_radius):
+            body = planner.plant.GetBodyFromFrameId(inspector.GetFrameId(d.id_G))
+            for name, instance in planner.objects.items():
+                if body.model_instance() == instance:
+                    near.add(name)
+        return sorted(near)
+
+    def plan_grasp(self, planner: ScenePlanner, X_WG: RigidTransform, q_start: np.ndarray
+                   ) -> tuple[dict | None, str]:
+        """Pre-grasp, grasp and lift configurations and the path there; (None, why) if infeasible."""
+        cfg = self.config.planning
+        q_pre = planner.solve_ik(gripper_offset(X_WG, -cfg.pregrasp_distance), q_start)
+        if q_pre is None:
+            return None, "no IK for the pre-grasp"
+        contact = self.objects_near(planner, X_WG.translation())
+        with planner.allowing_contact(contact):
+            q_grasp = planner.solve_ik(X_WG, q_pre)
+            if q_grasp is None:
+                return None, "no IK for the grasp"
+            if not planner.is_edge_free(q_pre, q_grasp):
+                return None, "approach in collision"
+            q_lift = planner.solve_ik(lifted(X_WG, cfg.lift_height), q_grasp)
+            if q_lift is None:
+                return None, "no IK for the lift"
+            approach = planner.time_path([q_pre, q_grasp], cfg.approach_speed)
+            lift = planner.time_path([q_grasp, q_lift], cfg.approach_speed)
+        path = planner.plan_path(q_start, q_pre)
+        if path is None:
+            return None, "no collision-free path to the pre-grasp"
+        return {"to_pregrasp": planner.time_path(path, cfg.speed), "approach": approach,
+                "lift": lift, "contact": contact, "q_lift": q_lift}, "ok"
+
+    # -- execution ----------------------------------------------------------------
+    def _play(self, segments: Sequence[PiecewisePolynomial], finger_events: Sequence[tuple[float, float]],
+              until: float | None = None) -> float:
+        """Plays arm segments back to back from now (each shifted in time), with the
+        finger command ramping between ``(duration after start, position)`` events;
+        returns the end time of the arm motion."""
+        t = self.station.time()
+        arm = None
+        for seg in segments:
+            seg = seg.Clone()
+            seg.shiftRight(t - seg.start_time())
+            if arm is None:
+                arm = seg
+            else:
+                arm.ConcatenateInTime(seg)
+            t = seg.end_time()
+        f_now = float(self.station.commander.finger.value(self.station.time())[0, 0])
+        times = [self.station.time()] + [self.station.time() + dt for dt, _ in finger_events]
+        values = [f_now] + [v for _, v in finger_events]
+        finger = PiecewisePolynomial.FirstOrderHold(times, np.array([values])) if len(times) > 1 else None
+        self.station.commander.set_plan(arm, finger)
+        return t
+
+    def _rise(self, start: dict[str, RigidTransform]) -> dict[str, float]:
+        now = self.object_poses()
+        return {n: float(now[n].translation()[2] - start[n].translation()[2]) for n in start}
+
+    def grasp(self, grasps: Sequence, task: str, target: str | None) -> TrialOutcome:
+        """Plans and executes the first feasible of the ranked ``grasps`` (4x4 X_WG
+        each) and judges it for ``task`` on object ``target``; the hand keeps
+        holding whatever it lifted."""
+        cfg = self.config
+        outcome = TrialOutcome(False, "no candidate", task, target)
+        if len(grasps) == 0:
+            return outcome
+        t0 = time.perf_counter()
+        planner = self.planner()
+        q_now = self.station.panda_positions()[:ARM_DOFS]
+        plan = None
+        for i, X in enumerate(list(grasps)[:cfg.max_candidates]):
+            plan, why = self.plan_grasp(planner, RigidTransform(np.asarray(X, float)), q_now)
+            if plan is not None:
+                outcome.executed_index, outcome.X_WG = i, np.asarray(X, float).tolist()
+                break
+            outcome.skipped.append({"index": i, "reason": why})
+        outcome.timings["planning"] = time.perf_counter() - t0
+        if plan is None:
+            outcome.reason = "no plan"
+            return outcome
+        t0 = time.perf_counter()
+        start = self.object_poses()
+        to_pre, approach = plan["to_pregrasp"], plan["approach"]
+        close_start = (to_pre.end_time() - to_pre.start_time()) + (approach.end_time() - approach.start_time())
+        self._play([to_pre, approach], [(close_start, FINGER_OPEN),
+                                        (close_start + cfg.close_time, FINGER_SQUEEZE)])
+        self.station.advance_to(self.station.time() + close_start + cfg.close_time + cfg.settle_time)
+        lift = plan["lift"]
+        t_lifted = self._play([lift], [])
+        self.station.advance_to(t_lifted)
+        rise_lifted = self._rise(start)
+        self.station.advance_to(t_lifted + cfg.hold_time)
+        outcome.timings["execution"] = time.perf_counter() - t0
+        self._judge_grasp(outcome, start, rise_lifted)
+        return outcome
+
+    def _judge_grasp(self, outcome: TrialOutcome, start: dict, rise_lifted: dict) -> None:
+        cfg = self.config
+        need = cfg.lift_fraction * cfg.planning.lift_height
+        outcome.rise = self._rise(start)
+        contacts = self.finger_contacts()
+        touching = {c.object for c in contacts}
+        outcome.held_objects = sorted(n for n in touching if outcome.rise[n] >= need)
+        target = outcome.target
+        if target is None:
+            outcome.reason = "wrong object" if outcome.held_objects else "missed"
+            return
+        parts = self.touched_parts(target, [c for c in contacts if c.object == target])
+        outcome.touched_parts = sorted(parts)
+        if target in outcome.held_objects:
+            part = TASK_PARTS.get(outcome.task)
+            if part is None or part in parts:
+                outcome.success, outcome.reason = True, "success"
+            else:
+                outcome.reason = "wrong part"
+        elif outcome.held_objects:
+            outcome.reason = "wrong object"
+        elif rise_lifted.get(target, 0.0) >= need:
+            outcome.reason = "slipped"
+        else:
+            outcome.reason = "missed"
+
+    def touched_parts(self, name: str, contacts: Sequence[Contact]) -> set[str]:
+        """Parts of object ``name`` the contacts lie on: a part whose name is in the
+        collision geometry's name, and "lip" for contacts near a rim frame."""
+        obj = self.scene.object(name)
+        part_names = sorted((p["name"] for p in obj.get("parts", [])), key=len, reverse=True)
+        rim = self._frame_now(name, "rim_center")
+        parts = set()
+        for c in contacts:
+            geometry = c.geometry.split("::")[-1].lower()
+            part = next((p for p in part_names if p.lower() in geometry), None)
+            if part is not None:
+                parts.add(part)
+            if rim is not None and part != "handle":
+                depth = (rim.inverse() @ c.p_W)[2]  # along the rim frame's axis (mug axis)
+                if -self.config.lip_depth <= depth <= 0.01:
+                    parts.add("lip")
+            for p in part_names:  # "ear_left" etc. count as "ear"
+                if p in parts and "_" in p:
+                    parts.add(p.split("_")[0])
+        return parts
+
+    def _frame_now(self, name: str, frame: str) -> RigidTransform | None:
+        """A ground-truth frame of object ``name`` moved with the object since the scene was made."""
+        obj = self.scene.object(name)
+        if frame not in obj.get("frames", {}):
+            return None
+        X_WO0 = RigidTransform(np.asarray(obj["X_WO"], float))
+        X_WF0 = RigidTransform(np.asarray(obj["frames"][frame], float))
+        return self.object_poses()[name] @ X_WO0.inverse() @ X_WF0
+
+    def carry(self, X_WG: RigidTransform, held: Sequence[str], release: bool = True,
+              pre_distance: float | None = None) -> str:
+        """Moves the held objects to ``X_WG`` (through a pre-pose ``pre_distance``
+        back along the approach), opens the hand and backs off; "ok" or why not."""
+        cfg = self.config.planning
+        pre_distance = cfg.pregrasp_distance if pre_distance is None else pre_distance
+        planner = self.planner()
+        for name in held:  # the held object moves with the hand: ignore it while planning
+            for body in planner.object_bodies(name):
+                planner.checker.SetCollisionFilteredWithAllBodies(body)
+        q_now = self.station.panda_positions()[:ARM_DOFS]
+        q_pre = planner.solve_ik(gripper_offset(X_WG, -pre_distance), q_now)
+        if q_pre is None:
+            return "no IK for the pre-place"
+        with planner.allowing_contact(self.objects_near(planner, X_WG.translation())):
+            q_place = planner.solve_ik(X_WG, q_pre)
+            if q_place is None:
+                return "no IK for the place"
+            down = planner.time_path([q_pre, q_place], cfg.approach_speed)
+            back = planner.time_path([q_place, q_pre], cfg.approach_speed)
+        path = planner.plan_path(q_now, q_pre)
+        if path is None:
+            return "no collision-free path to the pre-place"
+        to_pre = planner.time_path(path, cfg.speed)
+        t_open = (to_pre.end_time() - to_pre.start_time()) + (down.end_time() - down.start_time())
+        arm = [to_pre, down]
+        if release:
+            arm += [self._hold_segment(q_place, self.config.close_time + 0.2), back]
+        self._play(arm, [(t_open, FINGER_SQUEEZE), (t_open + self.config.close_time, FINGER_OPEN)]
+                   if release else [])
+        end = self.station.commander.arm.end_time()
+        self.station.advance_to(end)
+        return "ok"
+
+    @staticmethod
+    def _hold_segment(q_arm: np.ndarray, duration: float) -> PiecewisePolynomial:
+        q = ScenePlanner.full(q_arm).reshape(-1, 1)
+        return PiecewisePolynomial.ZeroOrderHold([0.0, duration], np.hstack([q, q]))
+
+    def place(self, place_poses: Sequence, grasp_pose, task: str, cup: str, rack: str | None
+              ) -> TrialOutcome:
+        """Grasps ``cup`` with ``grasp_pose`` (given, not evaluated), carries it to the
+        first feasible of the ranked ``place_poses`` and releases it; success when
+        the cup rests on the rack (touching it, not the table, not the hand) after
+        ``release_time``."""
+        outcome = self.grasp([grasp_pose], "cup_grasp", cup)
+        outcome.task = task
+        if not outcome.success:
+            outcome.reason = "no plan" if outcome.reason == "no plan" else "missed"
+            outcome.success = False
+            return outcome
+        outcome.success, outcome.reason = False, "no candidate"
+        if len(place_poses) == 0:
+            return outcome
+        t0 = time.perf_counter()
+        why = "no plan"
+        for i, X in enumerate(list(place_poses)[:self.config.max_candidates]):
+            why = self.carry(RigidTransform(np.asarray(X, float)), [cup])
+            if why == "ok":
+                outcome.executed_index, outcome.X_WG = i, np.asarray(X, float).tolist()
+                break
+            outcome.skipped.append({"index": i, "reason": why})
+        outcome.timings["place"] = time.perf_counter() - t0
+        if why != "ok":
+            outcome.reason = "no plan"
+            return outcome
+        self.station.advance_to(self.station.time() + self.config.release_time)
+        touching = self.contacts_between(cup, exclude_fingers=False)
+        on_rack = (rack in touching) if rack else bool(touching - {"table", "robot"})
+        if on_rack and "table" not in touching and "robot" not in touching:
+            outcome.success, outcome.reason = True, "success"
+        else:
+            outcome.reason = "missed" if "table" in touching else "slipped"
+        outcome.held_objects = sorted(touching)
+        return outcome
+
+    def drop_in_bin(self, held: Sequence[str]) -> str:
+        """Carries the held objects above the bin and lets go (language protocol)."""
+        from f3rm_drake.scenes.shapes import gripper_pose  # pure numpy helper (owner A)
+
+        X = gripper_pose([0, 0, -1], [1, 0, 0], BIN_CENTER + [0, 0, BIN_SIZE[2] + 0.15])
+        return self.carry(RigidTransform(X), held, pre_distance=0.0)
+
+    def recording_html(self) -> str | None:
+        """Self-contained Meshcat HTML of everything simulated so far (needs a meshcat)."""
+        if self.meshcat is None:
+            return None
+        self.station.visualizer.PublishRecording()
+        return self.meshcat.StaticHtml()
+
+
+def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
+                  target: str | None = None, config: ExecutionConfig | None = None,
+                  meshcat: Meshcat | None = None, place_grasp=None) -> TrialOutcome:
+    """Runs one trial: ranked ``grasps`` (4x4 X_WG each) for ``task`` in a scan or
+    scene directory. The target defaults to the scene's "target" object; for
+    ``cup_on_rack`` the grasps are place poses and the cup is first picked with
+    ``place_grasp`` (default: its ground-truth ``cup_grasp``)."""
+    scene = scene if isinstance(scene, TrialScene) else TrialScene.from_directory(scene)
+    target = target or scene.target()
+    trial = Trial(scene, config, meshcat)
+    if meshcat is not None:
+        trial.station.visualizer.StartRecording()
+    if task in PLACE_TASKS:
+        cup = scene.object(target)
+        grasp_pose = place_grasp if place_grasp is not None else cup["task_poses"]["cup_grasp"][0]
+        rack = next((o["name"] for o in scene.ground_truth["objects"] if o["category"] == "rack"), None)
+        return trial.place(grasps, grasp_pose, task, target, rack)
+    return trial.grasp(grasps, task, target)

@@ -1,0 +1,313 @@
+"""Kinematic planning for grasp execution: IK with collision constraints,
+RRT-Connect over ``SceneGraphCollisionChecker`` and Toppra timing.
+
+The planning model is the station's world with every scene object welded at
+its current pose (so configurations are the Panda's 9 joints). "Clearance"
+is the smallest signed distance kept between the robot and the scene; it is
+the checker's robot-environment padding, so ``CheckConfigCollisionFree`` and
+``CheckEdgeCollisionFree`` mean "at least ``clearance`` away".
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from typing import Iterator, Sequence
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.inverse_kinematics import (
+    InverseKinematics,
+    MinimumDistanceLowerBoundConstraint,
+)
+from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.planning import RobotDiagramBuilder, SceneGraphCollisionChecker
+from pydrake.solvers import Solve
+from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial
+
+from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
+from f3rm_drake.systems.controllers import (
+    ARM_DOFS,
+    FINGER_OPEN,
+    HAND_BODIES,
+    ObjectAdder,
+    build_world_plant,
+    exclude_hand_self_collisions,
+)
+
+
+@dataclasses.dataclass
+class PlanningConfig:
+    """IK, path and timing settings."""
+
+    #: Smallest robot-scene signed distance along free-space paths (m).
+    clearance: float = 0.01
+    #: Clearance at the grasp / place configuration and on the approach, with
+    #: the hand's contact with the target object allowed.
+    contact_clearance: float = 0.002
+    pregrasp_distance: float = 0.10
+    lift_height: float = 0.15
+    ik_position_tol: float = 0.003
+    ik_angle_tol_deg: float = 3.0
+    ik_attempts: int = 4
+    rrt_iterations: int = 1500
+    rrt_step: float = 0.3
+    edge_step: float = 0.03
+    shortcut_attempts: int = 40
+    #: Fractions of the Panda's joint velocity / acceleration limits.
+    speed: float = 0.5
+    approach_speed: float = 0.15
+    seed: int = 0
+
+
+def free_bodies(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list:
+    """Bodies of ``instance`` that are no joint's child (they float at Finalize)."""
+    children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(instance)}
+    return [plant.get_body(b) for b in plant.GetBodyIndices(instance) if b not in children]
+
+
+def body_key(plant: MultibodyPlant, body) -> str:
+    """``model instance::body`` name, unique within a plant."""
+    return f"{plant.GetModelInstanceName(body.model_instance())}::{body.name()}"
+
+
+def weld_objects(plant: MultibodyPlant, objects: dict[str, ModelInstanceIndex],
+                 poses: dict[str, RigidTransform] | None = None) -> None:
+    """Welds each object's free bodies to the world at ``poses[body_key]`` (default:
+    the body's default free pose). Call before ``Finalize``."""
+    for instance in objects.values():
+        for body in free_bodies(plant, instance):
+            X_WB = (poses or {}).get(body_key(plant, body))
+            if X_WB is None:
+                X_WB = plant.GetDefaultFloatingBaseBodyPose(body)
+            plant.WeldFrames(plant.world_frame(), body.body_frame(), X_WB)
+
+
+def gripper_offset(X_WG: RigidTransform, distance: float, axis: int = 2) -> RigidTransform:
+    """``X_WG`` moved by ``distance`` along its own ``axis`` (z: approach)."""
+    p = np.zeros(3)
+    p[axis] = distance
+    return X_WG @ RigidTransform(p)
+
+
+def lifted(X_WG: RigidTransform, height: float) -> RigidTransform:
+    """``X_WG`` moved up by ``height`` in the world."""
+    return RigidTransform(X_WG.rotation(), X_WG.translation() + [0.0, 0.0, height])
+
+
+def rrt_connect(start: np.ndarray, goal: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                is_free, is_edge_free, rng: np.random.Generator, step: float,
+                iterations: int) -> list[np.ndarray] | None:
+    """Bidirectional RRT (RRT-Connect, Kuffner & LaValle 2000); returns waypoints or None."""
+    trees = [([start], [-1]), ([goal], [-1])]
+
+    def extend(tree, target) -> int | None:
+        nodes, parents = tree
+        dists = np.linalg.norm(np.asarray(nodes) - target, axis=1)
+        i = int(np.argmin(dists))
+        q = nodes[i] + (target - nodes[i]) * min(1.0, step / max(dists[i], 1e-9))
+        if not (is_free(q) and is_edge_free(nodes[i], q)):
+            return None
+        nodes.append(q)
+        parents.append(i)
+        return len(nodes) - 1
+
+    def branch(tree, i) -> list[np.ndarray]:
+        nodes, parents = tree
+        out = []
+        while i >= 0:
+            out.append(nodes[i])
+            i = parents[i]
+        return out
+
+    for _ in range(iterations):
+        a, b = trees
+        new = extend(a, rng.uniform(lower, upper))
+        if new is not None:
+            q_new = a[0][new]
+            while True:  # greedy connect of the other tree toward q_new
+                j = extend(b, q_new)
+                if j is None:
+                    break
+                if np.linalg.norm(b[0][j] - q_new) < 1e-9:
+                    path = branch(a, new)[::-1] + branch(b, j)[1:]
+                    return path if a is trees[0] else path[::-1]
+        trees.reverse()
+    return None
+
+
+def shortcut(path: list[np.ndarray], is_edge_free, rng: np.random.Generator,
+             attempts: int) -> list[np.ndarray]:
+    """Random shortcutting: drops waypoints between pairs joined by a free edge."""
+    path = list(path)
+    for _ in range(attempts):
+        if len(path) <= 2:
+            break
+        i, j = sorted(rng.choice(len(path), 2, replace=False))
+        if j - i > 1 and is_edge_free(path[i], path[j]):
+            path = path[:i + 1] + path[j:]
+    return path
+
+
+class ScenePlanner:
+    """IK, collision checking and path planning against one frozen scene."""
+
+    def __init__(self, add_objects: ObjectAdder | None, object_poses: dict[str, RigidTransform]
+                 | None = None, config: PlanningConfig | None = None) -> None:
+        self.config = config or PlanningConfig()
+        builder = RobotDiagramBuilder(time_step=0.0)
+        plant = builder.plant()
+        self.world, self.objects = build_world_plant(plant, builder.scene_graph(), add_objects)
+        weld_objects(plant, self.objects, object_poses)
+        plant.Finalize()
+        exclude_hand_self_collisions(plant, builder.scene_graph(), self.world.panda)
+        self.diagram = builder.Build()
+        self.plant = plant
+        self.checker = SceneGraphCollisionChecker(
+            model=self.diagram, robot_model_instances=[self.world.panda],
+            edge_step_size=self.config.edge_step, env_collision_padding=self.config.clearance,
+            self_collision_padding=0.0)
+        self._context = self.diagram.CreateDefaultContext()
+        self._plant_context = plant.GetMyMutableContextFromRoot(self._context)
+        self._checker_context = self.checker.MakeStandaloneModelContext()
+        self.lower = plant.GetPositionLowerLimits()[:ARM_DOFS]
+        self.upper = plant.GetPositionUpperLimits()[:ARM_DOFS]
+        self.rng = np.random.default_rng(self.config.seed)
+        self._hand = [plant.GetBodyByName(n, self.world.panda) for n in HAND_BODIES]
+
+    # -- configurations ------------------------------------------------------
+    @staticmethod
+    def full(q_arm: np.ndarray, finger: float = FINGER_OPEN) -> np.ndarray:
+        """Panda positions (9) from the arm's 7 and one finger position."""
+        return np.concatenate([q_arm[:ARM_DOFS], [finger, finger]])
+
+    def object_bodies(self, name: str) -> list:
+        return [self.plant.get_body(b) for b in self.plant.GetBodyIndices(self.objects[name])]
+
+    @contextlib.contextmanager
+    def allowing_contact(self, objects: Sequence[str]) -> Iterator[None]:
+        """Within the block the hand may touch ``objects`` and the clearance to the
+        rest of the scene is ``contact_clearance``."""
+        pairs = [(h, o) for name in objects for o in self.object_bodies(name) for h in self._hand]
+        for h, o in pairs:
+            self.checker.SetCollisionFilteredBetween(h, o, True)
+        self.checker.SetPaddingAllRobotEnvironmentPairs(self.config.contact_clearance)
+        try:
+            yield
+        finally:
+            for h, o in pairs:
+                self.checker.SetCollisionFilteredBetween(h, o, False)
+            self.checker.SetPaddingAllRobotEnvironmentPairs(self.config.clearance)
+
+    def is_free(self, q_arm: np.ndarray) -> bool:
+        return bool(self.checker.CheckConfigCollisionFree(self.full(q_arm)))
+
+    def is_edge_free(self, q1: np.ndarray, q2: np.ndarray) -> bool:
+        return bool(self.checker.CheckEdgeCollisionFree(self.full(q1), self.full(q2)))
+
+    def signed_distance(self, q_arm: np.ndarray, finger: float = FINGER_OPEN) -> float:
+        """Smallest robot-environment signed distance (padding excluded) at ``q_arm``."""
+        clearance = self.checker.CalcRobotClearance(self.full(q_arm, finger), 1.0)
+        padding = self.checker.MaybeGetUniformRobotEnvironmentPadding() or 0.0
+        d = clearance.distances()
+        return float(np.min(d)) + padding if len(d) else np.inf
+
+    def gripper_pose(self, q_arm: np.ndarray) -> RigidTransform:
+        """X_WG at ``q_arm``."""
+        self.plant.SetPositions(self._plant_context, self.world.panda, self.full(q_arm))
+        hand = self.plant.GetFrameByName("panda_hand", self.world.panda)
+        return hand.CalcPoseInWorld(self._plant_context) @ RigidTransform(
+            [0.0, 0.0, HAND_TO_GRIPPER_OFFSET])
+
+    # -- inverse kinematics ---------------------------------------------------
+    def solve_ik(self, X_WG: RigidTransform, q_seed: np.ndarray) -> np.ndarray | None:
+        """Arm configuration putting the gripper at ``X_WG`` with the current
+        clearance, nearest ``q_seed``; None when none was found."""
+        cfg = self.config
+        hand = self.plant.GetFrameByName("panda_hand", self.world.panda)
+        for attempt in range(cfg.ik_attempts):
+            ik = InverseKinematics(self.plant, self._plant_context)
+            q = ik.q()
+            p = X_WG.translation()
+            ik.AddPositionConstraint(hand, [0.0, 0.0, HAND_TO_GRIPPER_OFFSET], self.plant.world_frame(),
+                                     p - cfg.ik_position_tol, p + cfg.ik_position_tol)
+            ik.AddOrientationConstraint(self.plant.world_frame(), X_WG.rotation(), hand,
+                                        RotationMatrix(), np.radians(cfg.ik_angle_tol_deg))
+            prog = ik.get_mutable_prog()
+            prog.AddBoundingBoxConstraint(FINGER_OPEN, FINGER_OPEN, q[ARM_DOFS:])
+            prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
+                self.checker, 0.0, self._checker_context, None, 0.02), q)
+            seed = self.full(q_seed)
+            prog.AddQuadraticErrorCost(np.eye(len(q)), seed, q)
+            guess = seed.copy()
+            if attempt:
+                guess[:ARM_DOFS] = np.clip(seed[:ARM_DOFS] + self.rng.normal(0, 0.4 * attempt,
+                                           ARM_DOFS), self.lower, self.upper)
+            result = Solve(prog, guess)
+            if result.is_success():
+                q_arm = result.GetSolution(q)[:ARM_DOFS]
+                if self.is_free(q_arm):
+                    return q_arm
+        return None
+
+    # -- paths and timing -----------------------------------------------------
+    def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray) -> list[np.ndarray] | None:
+        """Collision-free joint waypoints from ``q_start`` to ``q_goal`` (None if none found)."""
+        if not (self.is_free(q_start) and self.is_free(q_goal)):
+            return None
+        if self.is_edge_free(q_start, q_goal):
+            return [q_start, q_goal]
+        path = rrt_connect(q_start, q_goal, self.lower, self.upper, self.is_free, self.is_edge_free,
+                           self.rng, self.config.rrt_step, self.config.rrt_iterations)
+        return None if path is None else shortcut(path, self.is_edge_free, self.rng,
+                                                  self.config.shortcut_attempts)
+
+    def densify(self, path: list[np.ndarray], spacing: float) -> list[np.ndarray]:
+        """Waypoints at most ``spacing`` (rad) apart along the piecewise-linear path."""
+        out = [path[0]]
+        for a, b in zip(path[:-1], path[1:]):
+            n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+            out += [a + (b - a) * k / n for k in range(1, n + 1)]
+        return out
+
+    def time_path(self, path: list[np.ndarray], speed: float, start_time: float = 0.0,
+                  finger: float = FINGER_OPEN) -> PiecewisePolynomial:
+        """Times the waypoints with Toppra (from rest to rest, ``speed`` x the
+        joint velocity / acceleration limits); the returned arm trajectory
+        starts at ``start_time``. Samples keep the path's clearance: the
+        waypoints are densified until the smooth path stays free."""
+        for spacing in (np.inf, 0.3, 0.1, 0.03):
+            waypoints = path if spacing == np.inf else self.densify(path, spacing)
+            traj = self._toppra(waypoints, speed, finger)
+            samples = [traj.value(t).ravel()[:ARM_DOFS] for t in
+                       np.linspace(traj.start_time(), traj.end_time(),
+                                   max(10, int(traj.end_time() / 0.02)))]
+            if all(self.is_free(q) for q in samples):
+                break
+        traj.shiftRight(start_time)
+        return traj
+
+    def _toppra(self, waypoints: list[np.ndarray], speed: float, finger: float) -> PiecewisePolynomial:
+        q = np.array([self.full(w, finger) for w in waypoints]).T
+        if len(waypoints) < 2 or np.allclose(q[:, 0], q[:, -1]) and len(waypoints) == 2:
+            return PiecewisePolynomial.FirstOrderHold([0.0, 1e-3], np.hstack([q[:, :1], q[:, :1]]))
+        seg = np.linalg.norm(np.diff(q, axis=1), axis=0)
+        breaks = np.concatenate([[0.0], np.cumsum(np.maximum(seg, 1e-6))])
+        path = PiecewisePolynomial.CubicShapePreserving(breaks, q, zero_end_point_derivatives=True)
+        toppra = Toppra(path, self.plant, Toppra.CalcGridPoints(path, CalcGridPointsOptions()))
+        v = speed * self.plant.GetVelocityUpperLimits()
+        a = speed * np.minimum(self.plant.GetAccelerationUpperLimits(), 10.0)
+        toppra.AddJointVelocityLimit(-v, v)
+        toppra.AddJointAccelerationLimit(-a, a)
+        s = toppra.SolvePathParameterization()
+        if s is None:
+            raise RuntimeError("Toppra found no time parameterisation for the path")
+        timed = PathParameterizedTrajectory(path, s)
+        # Resample as a Hermite spline so the trajectory can be shifted in time.
+        times = np.linspace(0.0, timed.end_time(), max(3, int(np.ceil(timed.end_time() / 0.02)) + 1))
+        values = np.array([timed.value(t).ravel() for t in times]).T
+        rates = np.array([timed.EvalDerivative(t, 1).ravel() for t in times]).T
+        rates[:, [0, -1]] = 0.0
+        return PiecewisePolynomial.CubicHermite(times, values, rates)
