@@ -1,0 +1,1 @@
+"""Evaluation harness: the paper's few-shot and language protocols in simulation."""
