@@ -1,0 +1,199 @@
+"""Geometry building blocks for scene objects (numpy + trimesh, no Drake).
+
+Every object is one rigid body made of *parts*. A part has a visual mesh
+(in the object frame O, with a PBR colour / roughness / metalness look) and
+collision pieces that are Drake primitives (boxes, cylinders, spheres,
+ellipsoids), so contact is exact and fast: a mug wall is a ring of boxes, a
+handle a chain of boxes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+import trimesh
+
+#: Collision primitive kinds and the meaning of ``Primitive.size``.
+PRIMITIVE_SIZES = {"box": "x y z", "cylinder": "radius length", "sphere": "radius",
+                   "ellipsoid": "a b c"}
+
+
+def transform(R: np.ndarray | None = None, p: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 rigid transform from a rotation matrix and a translation."""
+    X = np.eye(4)
+    if R is not None:
+        X[:3, :3] = R
+    X[:3, 3] = p
+    return X
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def frame_from_axes(x: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """4x4 pose with x axis ``x`` (normalised), y made orthogonal to it, z = x cross y."""
+    x = np.asarray(x, float) / np.linalg.norm(x)
+    y = np.asarray(y, float) - np.dot(y, x) * x
+    y /= np.linalg.norm(y)
+    return transform(np.column_stack([x, y, np.cross(x, y)]), p)
+
+
+def gripper_pose(approach: np.ndarray, opening: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """X_WG of the gripper frame G (z = approach, y = finger opening axis) at ``p``."""
+    z = np.asarray(approach, float) / np.linalg.norm(approach)
+    y = np.asarray(opening, float) - np.dot(opening, z) * z
+    y /= np.linalg.norm(y)
+    return transform(np.column_stack([np.cross(y, z), y, z]), p)
+
+
+@dataclasses.dataclass(frozen=True)
+class Primitive:
+    """A convex collision piece: ``kind`` in PRIMITIVE_SIZES, pose ``X`` in the object frame."""
+
+    kind: str
+    size: tuple[float, ...]
+    X: np.ndarray
+
+    def mesh(self) -> trimesh.Trimesh:
+        """A closed triangle mesh of the piece in the object frame."""
+        if self.kind == "box":
+            m = trimesh.creation.box(extents=self.size)
+        elif self.kind == "cylinder":
+            m = trimesh.creation.cylinder(radius=self.size[0], height=self.size[1], sections=32)
+        elif self.kind == "sphere":
+            m = trimesh.creation.icosphere(subdivisions=3, radius=self.size[0])
+        elif self.kind == "ellipsoid":
+            m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+            m.apply_scale(self.size)
+        else:
+            raise ValueError(f"unknown primitive kind {self.kind!r}; valid: {sorted(PRIMITIVE_SIZES)}")
+        m.apply_transform(self.X)
+        return m
+
+
+def moved(prims: Sequence[Primitive], X: np.ndarray) -> list[Primitive]:
+    """The primitives re-posed by ``X`` (left-multiplied)."""
+    return [Primitive(p.kind, p.size, X @ p.X) for p in prims]
+
+
+@dataclasses.dataclass
+class Part:
+    """One labelled part of an object: visual mesh + look + collision pieces.
+
+    ``mesh_url`` (a ``package://`` visual mesh, e.g. from drake_models) replaces
+    ``mesh``; ``collision_urls`` add mesh collision geometry (convex in Drake).
+    """
+
+    name: str
+    description: str
+    category: str
+    mesh: trimesh.Trimesh | None
+    rgba: tuple[float, float, float, float] = (0.8, 0.8, 0.8, 1.0)
+    roughness: float = 0.5
+    metallic: float = 0.0
+    collision: list[Primitive] = dataclasses.field(default_factory=list)
+    mesh_url: str | None = None
+    collision_urls: list[str] = dataclasses.field(default_factory=list)
+
+
+def box(size: Sequence[float], p: Sequence[float] = (0, 0, 0), R: np.ndarray | None = None) -> Primitive:
+    return Primitive("box", tuple(float(s) for s in size), transform(R, p))
+
+
+def cylinder(radius: float, length: float, p: Sequence[float] = (0, 0, 0),
+             R: np.ndarray | None = None) -> Primitive:
+    return Primitive("cylinder", (float(radius), float(length)), transform(R, p))
+
+
+def sphere(radius: float, p: Sequence[float] = (0, 0, 0)) -> Primitive:
+    return Primitive("sphere", (float(radius),), transform(None, p))
+
+
+def ellipsoid(radii: Sequence[float], p: Sequence[float] = (0, 0, 0),
+              R: np.ndarray | None = None) -> Primitive:
+    return Primitive("ellipsoid", tuple(float(r) for r in radii), transform(R, p))
+
+
+def ring_of_boxes(r_in_bottom: float, r_out_bottom: float, z0: float, z1: float, n: int = 16,
+                  r_in_top: float | None = None, r_out_top: float | None = None,
+                  phase: float = 0.0) -> list[Primitive]:
+    """A (possibly tapered) tube wall between z0 and z1 as ``n`` overlapping boxes."""
+    r_in_top = r_in_bottom if r_in_top is None else r_in_top
+    r_out_top = r_out_bottom if r_out_top is None else r_out_top
+    r_mid_b, r_mid_t = 0.5 * (r_in_bottom + r_out_bottom), 0.5 * (r_in_top + r_out_top)
+    thickness = 0.5 * ((r_out_bottom - r_in_bottom) + (r_out_top - r_in_top))
+    dz = z1 - z0
+    tilt = np.arctan2(r_mid_t - r_mid_b, dz)  # outward lean of the wall
+    slant = np.hypot(dz, r_mid_t - r_mid_b)
+    width = 2.0 * max(r_out_bottom, r_out_top) * np.tan(np.pi / n) * 1.02
+    r_mid = 0.5 * (r_mid_b + r_mid_t)
+    pieces = []
+    for i in range(n):
+        a = phase + 2.0 * np.pi * i / n
+        R = rot_z(a) @ rot_y(tilt)
+        pieces.append(box((thickness, width, slant), (r_mid * np.cos(a), r_mid * np.sin(a), z0 + 0.5 * dz), R))
+    return pieces
+
+
+def revolve(profile: Sequence[Sequence[float]], sections: int = 48) -> trimesh.Trimesh:
+    """Closed surface of revolution about z from a closed (radius, z) profile polyline."""
+    profile = np.asarray(profile, dtype=float)
+    mesh = trimesh.creation.revolve(profile, sections=sections)
+    mesh.merge_vertices()
+    return mesh
+
+
+def tube(points: np.ndarray, section: str, radius: float, width: float | None = None,
+         ) -> tuple[trimesh.Trimesh, list[Primitive]]:
+    """A handle-like bar along a polyline: visual mesh and collision boxes.
+
+    ``section`` "round" (radius) or "flat" (radial ``radius`` x width across
+    the polyline's plane). The polyline lies in the object's xz plane.
+    """
+    points = np.asarray(points, dtype=float)
+    width = 2.0 * radius if width is None else width
+    meshes, prims = [], []
+    for a, b in zip(points[:-1], points[1:]):
+        d = b - a
+        length = float(np.linalg.norm(d))
+        # Segment frame: z along the segment, y = object y (the plane normal).
+        z = d / length
+        y = np.array([0.0, 1.0, 0.0])
+        x = np.cross(y, z)
+        R = np.column_stack([x, y, z])
+        mid = 0.5 * (a + b)
+        prims.append(box((2.0 * radius, width, length + radius), mid, R))
+        if section == "round":
+            seg = trimesh.creation.cylinder(radius=radius, height=length, sections=20)
+        else:
+            seg = trimesh.creation.box(extents=(2.0 * radius, width, length))
+        seg.apply_transform(transform(R, mid))
+        meshes.append(seg)
+    for p in points[1:-1] if section == "round" else []:
+        joint = trimesh.creation.icosphere(subdivisions=2, radius=radius)
+        joint.apply_translation(p)
+        meshes.append(joint)
+    if section != "round":  # fill the corners of a flat bar
+        for p in points[1:-1]:
+            meshes.append(trimesh.creation.box(extents=(2.0 * radius, width, 2.0 * radius),
+                                               transform=transform(None, p)))
+    return trimesh.util.concatenate(meshes), prims
+
+
+def primitives_mesh(prims: Sequence[Primitive]) -> trimesh.Trimesh:
+    """All pieces concatenated into one mesh (for hulls, bounds and mass)."""
+    return trimesh.util.concatenate([p.mesh() for p in prims])
