@@ -1,0 +1,40 @@
+"""``f3rm-drake features``: compute (or reuse) a teacher's cached patch features of a scan."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = ("compute a teacher's dense features of a scan into <scan>/features/<teacher>/ (fp16, cached; "
+        "'sim-oracle' is PRIVILEGED simulation ground truth)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="scan directory (from `f3rm-drake scan`)")
+    parser.add_argument("--teacher", required=True,
+                        help="teacher name (see `f3rm-drake teachers`), e.g. clip-vit-l14-336, sim-oracle")
+    parser.add_argument("--checkpoint", default=None,
+                        help="local weights file or directory (else $F3RM_<TEACHER>_CHECKPOINT, "
+                             "$F3RM_WEIGHTS_DIR, the Hugging Face cache)")
+    parser.add_argument("--random-init", action="store_true",
+                        help="random weights (tests and benchmarks only: the features mean nothing)")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--dtype", default=None, choices=["fp32", "bf16", "fp16"],
+                        help="autocast dtype (default: fp16 on CUDA, bf16 on CPUs that support it, else fp32)")
+    parser.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from f3rm_drake.teachers import extract_features, get_spec
+
+    spec = get_spec(args.teacher)
+    if spec.privileged:
+        print(f"note: {args.teacher} is PRIVILEGED: it reads the simulator's ground-truth labels "
+              "(an upper bound, not a perception model)")
+    fm = extract_features(args.data, args.teacher, batch_size=args.batch_size, progress=not args.no_progress,
+                          device=args.device, dtype=args.dtype, checkpoint=args.checkpoint,
+                          random_init=args.random_init)
+    n, hf, wf, d = fm.features.shape
+    print(f"{args.teacher}: {n} frames of {wf}x{hf} cells x {d} (fp16) for {fm.image_size[0]}x"
+          f"{fm.image_size[1]} images in {args.data}/features/{args.teacher}/")
+    return 0

@@ -1,0 +1,134 @@
+"""The teacher registry: one name per row of the paper's tables.
+
+Kinds: "image" (a 2D foundation model run on the scan's RGB images),
+"oracle" (privileged simulation ground truth, not a real perception model),
+"field" (the paper's baselines, whose features are read from the feature field
+itself; see ``f3rm_drake.fields``). Pure data: importing this module builds no
+model and imports neither open_clip nor timm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from f3rm_drake.teachers.preprocess import (CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD,
+                                            Preprocessing)
+
+#: Patch size (scan pixels) the sim-oracle averages its per-pixel embeddings over.
+ORACLE_PATCH = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherSpec:
+    """What a teacher is. ``feature_dim`` is None where the field decides it
+    (``intermediate``). ``arch``/``pretrained``: open_clip model name and tag,
+    or timm model name (``pretrained`` None)."""
+
+    name: str
+    kind: str
+    feature_dim: int | None
+    has_text: bool
+    description: str
+    family: str = ""  # "maskclip-vit", "maskclip-resnet", "dino", "oracle", "field"
+    arch: str = ""
+    pretrained: str | None = None
+    preprocessing: Preprocessing | None = None
+    privileged: bool = False
+
+    def grid_size(self, width: int, height: int) -> tuple[int, int]:
+        """(Wf, Hf) of this teacher's feature grid for a ``width`` x ``height`` image."""
+        if self.preprocessing is None:
+            raise ValueError(f"teacher {self.name!r} is a {self.kind} baseline with no 2D feature grid")
+        return self.preprocessing.grid_size(width, height)
+
+
+def _clip(short_side: int, patch: int, rule: str = "conv") -> Preprocessing:
+    return Preprocessing(short_side, patch, patch, rule, CLIP_MEAN, CLIP_STD)
+
+
+TEACHERS: dict[str, TeacherSpec] = {s.name: s for s in [
+    TeacherSpec("clip-vit-l14-336", "image", 768, True,
+                "MaskCLIP on CLIP ViT-L/14@336px (OpenAI weights); paper default",
+                "maskclip-vit", "ViT-L-14-336", "openai", _clip(336, 14)),
+    TeacherSpec("clip-vit-b16", "image", 512, True,
+                "MaskCLIP on CLIP ViT-B/16 (OpenAI weights); light CPU default",
+                "maskclip-vit", "ViT-B-16", "openai", _clip(224, 16)),
+    TeacherSpec("clip-rn50x64", "image", 1024, True,
+                "MaskCLIP on the CLIP RN50x64 attention pool (OpenAI weights); paper's best",
+                "maskclip-resnet", "RN50x64", "openai", _clip(448, 32, "resnet")),
+    TeacherSpec("clip-rn50", "image", 1024, True,
+                "MaskCLIP on the CLIP RN50 attention pool (OpenAI weights); light ResNet",
+                "maskclip-resnet", "RN50", "openai", _clip(224, 32, "resnet")),
+    TeacherSpec("dino-vits8", "image", 384, False,
+                "DINO ViT-S/8, stride 4, last-layer keys, heads concatenated",
+                "dino", "vit_small_patch8_224.dino", None,
+                Preprocessing(224, 8, 4, "conv", IMAGENET_MEAN, IMAGENET_STD)),
+    TeacherSpec("sim-oracle", "oracle", 384, True,
+                "PRIVILEGED simulation oracle: MiniLM embedding of the ground-truth part "
+                f"description under each pixel, averaged over {ORACLE_PATCH}-px patches",
+                "oracle", "all-MiniLM-L6-v2", None,
+                Preprocessing(None, ORACLE_PATCH, ORACLE_PATCH, "conv"), privileged=True),
+    TeacherSpec("density", "field", 1, False,
+                "baseline: the field's own opacity alpha (computed by the field)", "field"),
+    TeacherSpec("rgb", "field", 4, False,
+                "baseline: the field's RGB plus alpha (computed by the field)", "field"),
+    TeacherSpec("intermediate", "field", None, False,
+                "baseline: the NeRF geometry network's intermediate features (computed by the field)",
+                "field"),
+]}
+
+
+def get_spec(name: str) -> TeacherSpec:
+    """The registry entry of ``name``; ValueError listing the valid names otherwise."""
+    try:
+        return TEACHERS[name]
+    except KeyError:
+        raise ValueError(f"unknown teacher {name!r}; valid teachers: {', '.join(TEACHERS)}") from None
+
+
+def get_teacher(name: str, device: str = "cpu", dtype=None, checkpoint=None, random_init: bool = False):
+    """A ready ``Teacher`` (``f3rm_drake.teachers.teacher``) for registry entry ``name``.
+
+    Weights are resolved first (``MissingWeightsError`` before any work when
+    there are none; random weights only with ``random_init``); the model is
+    built once per process and reused. ``dtype``: autocast dtype, default fp16
+    on CUDA, bf16 on CPUs with native bf16, else fp32.
+    """
+    from f3rm_drake.teachers.teacher import ImageTeacher
+    from f3rm_drake.teachers.weights import resolve_weights
+
+    spec = get_spec(name)
+    weights = resolve_weights(spec, checkpoint=checkpoint, random_init=random_init)
+    if spec.family == "oracle":
+        from f3rm_drake.teachers.oracle import SimOracleTeacher
+        return SimOracleTeacher(spec, weights, device)
+    if spec.family in ("maskclip-vit", "maskclip-resnet"):
+        from f3rm_drake.teachers.clip import build_maskclip
+        network = build_maskclip(spec, weights, device)
+    else:
+        from f3rm_drake.teachers.dino import build_dino
+        network = build_dino(spec, weights, device)
+    return ImageTeacher(spec, weights, network, device, dtype)
+
+
+def get_text_encoder(name: str, device: str = "cpu", checkpoint=None, random_init: bool = False):
+    """texts -> (n, D) L2-normalised embeddings in teacher ``name``'s feature space.
+
+    CLIP teachers use their CLIP text tower (same weights as the image side);
+    ``sim-oracle`` uses its MiniLM sentence model. ValueError for teachers
+    without a text side (DINO, field baselines). The returned callable has
+    ``feature_dim``.
+    """
+    from f3rm_drake.teachers.weights import resolve_weights
+
+    spec = get_spec(name)
+    if not spec.has_text:
+        with_text = [n for n, s in TEACHERS.items() if s.has_text]
+        raise ValueError(f"teacher {name!r} has no text encoder (language queries need one of "
+                         f"{', '.join(with_text)})")
+    weights = resolve_weights(spec, checkpoint=checkpoint, random_init=random_init)
+    if spec.family == "oracle":
+        from f3rm_drake.teachers.oracle import MiniLMTextEncoder
+        return MiniLMTextEncoder(device)
+    from f3rm_drake.teachers.clip import CLIPTextEncoder
+    return CLIPTextEncoder(spec.arch, weights, device)
