@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 from pydrake.geometry import (
     AddContactMaterial,
+    AddRigidHydroelasticProperties,
     Box,
     CollisionFilterDeclaration,
     Meshcat,
@@ -88,6 +89,7 @@ def add_finger_pads(plant: MultibodyPlant, panda: ModelInstanceIndex) -> None:
         body = plant.GetBodyByName(name, panda)
         props = ProximityProperties()
         AddContactMaterial(friction=PAD_FRICTION, properties=props)
+        AddRigidHydroelasticProperties(resolution_hint=0.01, properties=props)
         X_FP = RigidTransform([0.0, sign * PAD_CENTER_Y, PAD_CENTER_Z])
         plant.RegisterCollisionGeometry(body, X_FP, Box(*PAD_SIZE), f"{name}_pad", props)
 

@@ -49,6 +49,8 @@ FAILURE_REASONS = ("no candidate", "no plan", "missed", "slipped", "wrong part",
 #: Part tasks: the part of the target the fingers must touch.
 TASK_PARTS = {"mug_lip": "lip", "mug_handle": "handle", "caterpillar_ear": "ear",
               "screwdriver_handle": "handle"}
+#: Parts that must not be touched: a lip grasp that holds the handle is the wrong part.
+TASK_EXCLUDED_PARTS = {"mug_lip": ("handle",)}
 PLACE_TASKS = ("cup_on_rack",)
 #: Finger command when closing: a little past closed, so the hand squeezes.
 FINGER_SQUEEZE = -0.01
@@ -348,7 +350,8 @@ class Trial:
         outcome.touched_parts = sorted(parts)
         if target in outcome.held_objects:
             part = TASK_PARTS.get(outcome.task)
-            if part is None or part in parts:
+            excluded = set(TASK_EXCLUDED_PARTS.get(outcome.task, ())) & parts
+            if (part is None or part in parts) and not excluded:
                 outcome.success, outcome.reason = True, "success"
             else:
                 outcome.reason = "wrong part"

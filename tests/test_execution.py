@@ -1,0 +1,142 @@
+"""Grasp execution is judged from the physics, and plans keep their clearance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.geometry import (
+    AddCompliantHydroelasticProperties,
+    AddContactMaterial,
+    Box,
+    ProximityProperties,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import CoulombFriction
+from pydrake.multibody.tree import SpatialInertia
+
+from f3rm_drake.scenes.shapes import gripper_pose
+from f3rm_drake.systems.controllers import Q_HOME
+from f3rm_drake.systems.execution import ExecutionConfig, TrialScene, execute_grasp
+from f3rm_drake.systems.planning import PlanningConfig, ScenePlanner, gripper_offset
+
+#: Short holds keep the tests fast; the judging logic is the same.
+FAST = ExecutionConfig(hold_time=0.5, settle_time=0.1)
+MUG_AT = np.array([0.5, 0.05, 0.0])
+#: A box "mug": body 5x5x8 cm with a handle plate on +x; object frame at the bottom centre.
+BODY = ((0.05, 0.05, 0.08), (0.0, 0.0, 0.04))
+HANDLE = ((0.02, 0.012, 0.04), (0.045, 0.0, 0.05))
+
+
+def _add_box(plant, body, size, p, name, rgba):
+    props = ProximityProperties()
+    AddContactMaterial(friction=CoulombFriction(0.8, 0.6), properties=props)
+    AddCompliantHydroelasticProperties(0.01, 1e6, props)  # like the generated scenes' objects
+    plant.RegisterCollisionGeometry(body, RigidTransform(p), Box(*size), f"{name}_collision", props)
+    plant.RegisterVisualGeometry(body, RigidTransform(p), Box(*size), f"{name}_visual", rgba)
+
+
+def add_mug(plant, parser):
+    instance = plant.AddModelInstance("mug_0")
+    body = plant.AddRigidBody("mug_link", instance, SpatialInertia.SolidBoxWithMass(
+        0.25, 0.05, 0.05, 0.08))
+    _add_box(plant, body, *BODY, "body", [0.8, 0.2, 0.2, 1.0])
+    _add_box(plant, body, *HANDLE, "handle", [0.8, 0.2, 0.2, 1.0])
+    plant.SetDefaultFloatingBaseBodyPose(body, RigidTransform(MUG_AT))
+    return {"mug_0": instance}
+
+
+def _mug_ground_truth():
+    X_WO = np.eye(4)
+    X_WO[:3, 3] = MUG_AT
+    rim = X_WO.copy()
+    rim[2, 3] += BODY[0][2]
+    return {"objects": [{
+        "name": "mug_0", "role": "target", "category": "mug", "X_WO": X_WO.tolist(),
+        "parts": [{"name": "body"}, {"name": "handle"}], "frames": {"rim_center": rim.tolist()}}]}
+
+
+@pytest.fixture(scope="module")
+def mug_scene():
+    return TrialScene(add_mug, _mug_ground_truth())
+
+
+def lip_grasp(dx: float = 0.0) -> np.ndarray:
+    """Top-down pinch of the body wall just below the rim (fingers close along y)."""
+    return gripper_pose([0, 0, -1], [0, 1, 0], MUG_AT + [dx, 0.0, 0.065])
+
+
+def handle_grasp() -> np.ndarray:
+    return gripper_pose([0, 0, -1], [0, 1, 0], MUG_AT + [HANDLE[1][0], 0.0, 0.06])
+
+
+def test_good_grasp_is_a_success(mug_scene):
+    outcome = execute_grasp(mug_scene, [lip_grasp()], "mug_lip", config=FAST)
+    assert outcome.success, outcome
+    assert outcome.reason == "success"
+    assert outcome.rise["mug_0"] > 0.075
+    assert "lip" in outcome.touched_parts and "handle" not in outcome.touched_parts
+
+
+def test_pose_5cm_off_is_a_miss(mug_scene):
+    outcome = execute_grasp(mug_scene, [lip_grasp(dx=-0.05)], "mug_lip", config=FAST)
+    assert not outcome.success
+    assert outcome.reason == "missed"
+    assert outcome.rise["mug_0"] < 0.03  # not lifted (the palm may knock it over)
+
+
+def test_handle_grasp_for_lip_task_is_wrong_part(mug_scene):
+    outcome = execute_grasp(mug_scene, [handle_grasp()], "mug_lip", config=FAST)
+    assert not outcome.success
+    assert outcome.reason == "wrong part", outcome
+    assert outcome.rise["mug_0"] > 0.075  # it was lifted, by the handle
+    assert "handle" in outcome.touched_parts
+
+
+def test_no_candidates_and_unreachable_poses_are_reported(mug_scene):
+    assert execute_grasp(mug_scene, [], "mug_lip", config=FAST).reason == "no candidate"
+    far = gripper_pose([0, 0, -1], [0, 1, 0], [1.6, 0.0, 0.1])  # beyond the Panda's reach
+    outcome = execute_grasp(mug_scene, [far], "mug_lip", config=FAST)
+    assert outcome.reason == "no plan" and outcome.skipped[0]["reason"].startswith("no IK")
+
+
+def add_wall(plant, parser):
+    """A fixed wall (y = -0.15, 30 cm high) the arm must reach over, beside the mug."""
+    instances = add_mug(plant, parser)
+    instance = plant.AddModelInstance("wall")
+    body = plant.AddRigidBody("wall_link", instance)
+    plant.WeldFrames(plant.world_frame(), body.body_frame(), RigidTransform([0.45, -0.15, 0.15]))
+    _add_box(plant, body, (0.3, 0.02, 0.3), (0, 0, 0), "wall", [0.5, 0.5, 0.5, 1.0])
+    return {**instances, "wall": instance}
+
+
+def robot_environment_distance(planner: ScenePlanner, q_arm: np.ndarray) -> float:
+    """Smallest signed distance robot-vs-scene, straight from SceneGraph (independent of the checker)."""
+    plant, context = planner.plant, planner.diagram.CreateDefaultContext()
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(context), planner.world.panda, planner.full(q_arm))
+    sg = planner.diagram.scene_graph()
+    query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(context))
+    inspector = query.inspector()
+
+    def is_robot(g):
+        return plant.GetBodyFromFrameId(inspector.GetFrameId(g)).model_instance() == planner.world.panda
+
+    d = [p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(0.2)
+         if is_robot(p.id_A) != is_robot(p.id_B)]
+    return min(d) if d else np.inf
+
+
+def test_planned_path_keeps_clearance():
+    config = PlanningConfig(clearance=0.015, seed=1)
+    planner = ScenePlanner(add_wall, None, config)
+    goal = gripper_offset(RigidTransform(gripper_pose([0, 0, -1], [1, 0, 0], [0.5, -0.3, 0.1])), -0.1)
+    q_goal = planner.solve_ik(goal, Q_HOME)
+    assert q_goal is not None
+    assert not planner.is_edge_free(Q_HOME, q_goal), "test scene should force a detour"
+    path = planner.plan_path(Q_HOME, q_goal)
+    assert path is not None and len(path) > 2
+    traj = planner.time_path(path, config.speed)
+    times = np.linspace(traj.start_time(), traj.end_time(), 150)
+    distances = [robot_environment_distance(planner, traj.value(t).ravel()) for t in times]
+    assert min(distances) >= config.clearance - 1e-3
+    np.testing.assert_allclose(traj.value(traj.end_time()).ravel()[:7], q_goal, atol=1e-3)
+    assert np.allclose(traj.EvalDerivative(traj.end_time(), 1), 0.0, atol=1e-6)
