@@ -19,6 +19,9 @@ from f3rm_drake.systems.world import add_scene, add_table
 #: Simulation used to settle a scene (discrete SAP plant).
 SETTLE_TIME_STEP = 1e-3
 SETTLE_DURATION = 0.6
+SETTLE_MAX_DURATION = 3.0
+#: (linear m/s, angular rad/s) under which an object counts as at rest.
+REST_SPEED = (2e-3, 2e-2)
 
 
 class SceneSim:
@@ -57,6 +60,10 @@ class SceneSim:
             out[name] = (float(np.linalg.norm(V.translational())), float(np.linalg.norm(V.rotational())))
         return out
 
+    def at_rest(self) -> bool:
+        """True when every free object is slower than ``REST_SPEED``."""
+        return all(v < REST_SPEED[0] and w < REST_SPEED[1] for v, w in self.speeds().values())
+
     def min_signed_distances(self) -> dict[str, float]:
         """Per object, the most negative signed distance to any other geometry (table, objects)."""
         query = self.scene_graph.get_query_output_port().Eval(
@@ -76,8 +83,15 @@ class SceneSim:
         return out
 
 
-def settle_scene(scene_dir, duration: float = SETTLE_DURATION) -> dict[str, np.ndarray]:
-    """Simulates the scene's objects falling onto the table for ``duration`` s; returns X_WO per object."""
+def settle_scene(scene_dir, duration: float = SETTLE_DURATION, max_duration: float = SETTLE_MAX_DURATION,
+                 ) -> dict[str, np.ndarray]:
+    """Lets the scene's objects fall onto the table and come to rest; returns X_WO per object.
+
+    Simulates ``duration`` s, then more in steps of 0.2 s (up to ``max_duration``)
+    until every free object is slower than ``REST_SPEED``.
+    """
     sim = SceneSim(scene_dir)
     sim.advance(duration)
+    while sim.context.get_time() < max_duration and not sim.at_rest():
+        sim.advance(0.2)
     return sim.poses()

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import (
     AddCompliantHydroelasticProperties,
+    LightParameter,
+    RenderEngineVtkParams,
     AddContactMaterial,
     Box,
     GeometryInstance,
@@ -38,11 +40,23 @@ from f3rm_drake.systems.drake_models import ENV_VAR, PANDA_URL, make_parser
 #: 60 robot (arm, hand, selfie stick, camera), 100 and up scene object parts
 #: (defined in ``f3rm_drake.scenes.labels``, re-exported here).
 __all__ = ["BACKGROUND_LABEL", "FIRST_OBJECT_LABEL", "ROBOT_LABEL", "TABLE_LABEL", "World", "add_panda",
-           "add_scene", "add_table", "add_world", "load_scene_ground_truth", "set_render_label"]
+           "add_scene", "add_table", "add_world", "load_scene_ground_truth", "register_labelled_geometry",
+           "render_engine_params", "set_render_label"]
 #: Table extent in W: the top face is z = 0.
 TABLE_MIN = np.array([-0.35, -0.75, -0.05])
 TABLE_MAX = np.array([1.05, 0.75, 0.0])
 TABLE_RGBA = (0.62, 0.47, 0.33, 1.0)
+
+
+def render_engine_params() -> RenderEngineVtkParams:
+    """RenderEngineVtk settings that show the scene's colours: a key light from above
+    and a fill headlight (Drake's default single light renders PBR colours dark)."""
+    params = RenderEngineVtkParams()
+    params.lights = [
+        LightParameter(type="directional", direction=[0.3, 0.2, -1.0], intensity=1.6, frame="world"),
+        LightParameter(type="directional", direction=[0.0, 0.0, 1.0], intensity=0.8, frame="camera"),
+    ]
+    return params
 
 
 @dataclasses.dataclass
@@ -61,20 +75,28 @@ def add_table(plant: MultibodyPlant) -> ModelInstanceIndex:
     size = TABLE_MAX - TABLE_MIN
     X_WB = RigidTransform(0.5 * (TABLE_MIN + TABLE_MAX))
     plant.WeldFrames(plant.world_frame(), body.body_frame(), X_WB)
-    shape = Box(*size)
     proximity = ProximityProperties()
-    AddContactMaterial(friction=CoulombFriction(0.8, 0.6), properties=proximity)
     AddCompliantHydroelasticProperties(resolution_hint=0.05, hydroelastic_modulus=1e7,
                                        properties=proximity)
-    plant.RegisterCollisionGeometry(body, RigidTransform(), shape, "table_collision", proximity)
-    visual = GeometryInstance(RigidTransform(), shape, "table_visual")
-    visual.set_illustration_properties(MakePhongIllustrationProperties(np.array(TABLE_RGBA)))
+    register_labelled_geometry(plant, body, RigidTransform(), Box(*size), "table", TABLE_RGBA, TABLE_LABEL,
+                               proximity)
+    return instance
+
+
+def register_labelled_geometry(plant: MultibodyPlant, body, X_BG: RigidTransform, shape, name: str, rgba,
+                               label: int, proximity: ProximityProperties | None = None) -> None:
+    """Registers ``shape`` on ``body`` as collision (friction 0.8 / 0.6 added) and as a visual
+    coloured ``rgba`` with render label ``label`` (names ``<name>_collision``, ``<name>_visual``)."""
+    proximity = ProximityProperties(proximity) if proximity is not None else ProximityProperties()
+    AddContactMaterial(friction=CoulombFriction(0.8, 0.6), properties=proximity)
+    plant.RegisterCollisionGeometry(body, X_BG, shape, f"{name}_collision", proximity)
+    visual = GeometryInstance(X_BG, shape, f"{name}_visual")
+    visual.set_illustration_properties(MakePhongIllustrationProperties(np.array(rgba)))
     perception = PerceptionProperties()
-    perception.AddProperty("phong", "diffuse", Rgba(*TABLE_RGBA))
-    perception.AddProperty("label", "id", RenderLabel(TABLE_LABEL))
+    perception.AddProperty("phong", "diffuse", Rgba(*rgba))
+    perception.AddProperty("label", "id", RenderLabel(int(label)))
     visual.set_perception_properties(perception)
     plant.RegisterVisualGeometry(body, visual)
-    return instance
 
 
 def add_panda(plant: MultibodyPlant, parser=None) -> ModelInstanceIndex:

@@ -16,14 +16,26 @@ from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.scene_settle import SceneSim
 from f3rm_drake.systems.world import add_scene, add_world, load_scene_ground_truth
 
-FAMILIES_UNDER_TEST = ("mug_handle",)
+FAMILIES_UNDER_TEST = SCENE_FAMILIES
 
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("scenes")
-    return {family: generate_scene(family, seed=1, num_distractors=2, out_dir=root / family)
+    return {family: generate_scene(family, seed=1, num_distractors=2 if family == "mug_handle" else 1,
+                                   out_dir=root / family)
             for family in FAMILIES_UNDER_TEST}
+
+
+@pytest.fixture(scope="module")
+def sims(scenes):
+    cache = {}
+
+    def get(family):
+        if family not in cache:
+            cache[family] = SceneSim(scenes[family])
+        return cache[family]
+    return get
 
 
 def test_same_arguments_same_files_and_different_seeds_differ(tmp_path, scenes):
@@ -40,7 +52,7 @@ def test_same_arguments_same_files_and_different_seeds_differ(tmp_path, scenes):
 def test_settled_scene_is_at_rest_apart_and_inside_workspace(scenes, family):
     scene = scenes[family]
     truth = load_scene_ground_truth(scene)
-    sim = SceneSim(scene)
+    sim = SceneSim(scene)  # its own: this test moves time forward
     for name, d in sim.min_signed_distances().items():
         assert d > -1e-3, f"{name} penetrates something by {-d * 1000:.2f} mm after settling"
     start = sim.poses()
@@ -52,18 +64,15 @@ def test_settled_scene_is_at_rest_apart_and_inside_workspace(scenes, family):
     end = sim.poses()
     for name in sim.free:
         assert np.linalg.norm(end[name][:3, 3] - start[name][:3, 3]) < 3e-3, f"{name} moved after settling"
-    # Inside the workspace: every collision geometry's bounding points.
-    inspector = sim.scene_graph.model_inspector()
+    # Inside the workspace: every collision piece's origin; each object's centre in the placement area.
     query = sim.scene_graph.get_query_output_port().Eval(sim.scene_graph.GetMyContextFromRoot(sim.context))
     for name, inst in sim.instances.items():
-        p = end[name][:3, 3]
-        assert 0.3 <= p[0] <= 0.75 and -0.35 <= p[1] <= 0.35, f"{name} at {p} is outside the placement area"
         body = sim.plant.GetBodyByName("body_link", inst)
-        for g in sim.plant.GetCollisionGeometriesForBody(body):
-            X_WG = query.GetPoseInWorld(g)
-            lo, hi = X_WG.translation() - 0.06, X_WG.translation() + 0.06
-            assert np.all(lo[:2] > frames.WORKSPACE_MIN[:2] - 0.06) and np.all(hi[:2] < frames.WORKSPACE_MAX[:2] + 0.06)
-            assert X_WG.translation()[2] < frames.WORKSPACE_MAX[2], inspector.GetName(g)
+        points = np.array([query.GetPoseInWorld(g).translation()
+                           for g in sim.plant.GetCollisionGeometriesForBody(body)])
+        assert np.all(points[:, :2] > frames.WORKSPACE_MIN[:2]) and np.all(points < frames.WORKSPACE_MAX), name
+        centre = 0.5 * (points.min(0) + points.max(0))
+        assert 0.3 <= centre[0] <= 0.75 and -0.35 <= centre[1] <= 0.35, f"{name} at {centre} is outside"
 
 
 @pytest.mark.parametrize("family", FAMILIES_UNDER_TEST)
@@ -78,9 +87,21 @@ def test_every_part_has_its_own_label_and_description(scenes, family):
             assert entry == {"object": obj["name"], "part": part["name"], "description": part["description"],
                              "category": part["category"]}
             assert obj["attributes"]["color"] in part["description"]
-    mug = next(o for o in truth["objects"] if o["category"] == "mug")
-    assert [p["name"] for p in mug["parts"]] == ["body", "lip", "handle"]
-    assert mug["parts"][2]["description"].startswith("the handle of a ")
+    expected_parts = {"mug": ["body", "lip", "handle"], "caterpillar": ["body", "head", "eyes", "ear_left", "ear_right"],
+                      "screwdriver": ["handle", "shaft"], "cup": ["body", "rim"]}
+    for obj in truth["objects"]:
+        if obj["category"] in expected_parts:
+            assert [p["name"] for p in obj["parts"]] == expected_parts[obj["category"]]
+        if obj["category"] == "drying rack":
+            pegs = [p for p in obj["parts"] if p["name"].startswith("peg_")]
+            assert len(pegs) >= 2 and all(p["category"] == "rack peg" for p in pegs)
+            assert {f"{p['name']}_tip" for p in pegs} == set(obj["frames"])
+    targets = [o for o in truth["objects"] if o["role"] == "target"]
+    family_category = {"mug_lip": "mug", "mug_handle": "mug", "caterpillar_ear": "caterpillar",
+                       "screwdriver_handle": "screwdriver", "cup_on_rack": "drying rack", "language": "mug"}
+    assert family_category[family] in {o["category"] for o in targets}
+    task = {"language": "mug_lip", "cup_on_rack": "cup_grasp"}.get(family, family)
+    assert any(o["task_poses"].get(task) for o in targets), f"no {task} task poses in a {family} scene"
 
 
 def _plant_with_scene(scene_dir):
@@ -122,10 +143,9 @@ def _part_distance(sim, truth, obj_name, part_name, p_W) -> float:
     return min(r.distance for r in query.ComputeSignedDistanceToPoint(p_W, threshold=1.0) if r.id_G in ids)
 
 
-def test_mug_task_poses_sit_on_the_lip_and_the_handle(scenes):
-    scene = scenes["mug_handle"]
-    truth = load_scene_ground_truth(scene)
-    sim = SceneSim(scene)
+def test_mug_task_poses_sit_on_the_lip_and_the_handle(scenes, sims):
+    truth = load_scene_ground_truth(scenes["mug_handle"])
+    sim = sims("mug_handle")
     mug = next(o for o in truth["objects"] if o["category"] == "mug")
     rim = np.array(mug["frames"]["rim_center"])
     for X in mug["task_poses"]["mug_lip"]:
@@ -145,6 +165,94 @@ def test_mug_task_poses_sit_on_the_lip_and_the_handle(scenes):
         # Fingers close across the handle: the opening axis is normal to the handle's plane.
         y_mug = np.array(mug["X_WO"])[:3, 1]
         assert abs(X[:3, 1] @ y_mug) > 0.99
+
+
+def _target(truth, category):
+    return next(o for o in truth["objects"] if o["category"] == category and o["role"] == "target")
+
+
+def test_caterpillar_ear_poses_pinch_each_ear_from_above(scenes, sims):
+    truth = load_scene_ground_truth(scenes["caterpillar_ear"])
+    sim = sims("caterpillar_ear")
+    cat = _target(truth, "caterpillar")
+    poses = [np.array(X) for X in cat["task_poses"]["caterpillar_ear"]]
+    assert len(poses) == 2
+    forward = np.array(cat["X_WO"])[:3, 0]
+    for X, ear in zip(poses, ("ear_left", "ear_right")):
+        assert _part_distance(sim, truth, cat["name"], ear, X[:3, 3]) < 0.0  # inside the ear
+        other = "ear_right" if ear == "ear_left" else "ear_left"
+        assert _part_distance(sim, truth, cat["name"], other, X[:3, 3]) > 0.005
+        assert X[2, 2] < -0.99 and abs(X[:3, 1] @ forward) > 0.99  # from above, across the thin ear
+
+
+def test_screwdriver_poses_hold_the_handle_not_the_shaft(scenes, sims, tmp_path):
+    truth = load_scene_ground_truth(scenes["screwdriver_handle"])
+    sim = sims("screwdriver_handle")
+    sd = _target(truth, "screwdriver")
+    axis = np.array(sd["X_WO"])[:3, 2]
+    for X in map(np.array, sd["task_poses"]["screwdriver_handle"]):
+        assert frames.is_rigid_transform(X)
+        assert _part_distance(sim, truth, sd["name"], "handle", X[:3, 3]) < 0.0
+        assert _part_distance(sim, truth, sd["name"], "shaft", X[:3, 3]) > 0.01
+        assert abs(X[:3, 1] @ axis) < 1e-6 and X[2, 2] < -0.99  # fingers close across the handle, from above
+    # The other pose (lying vs standing in a holder) also appears across seeds.
+    poses = {load_scene_ground_truth(generate_scene("screwdriver_handle", seed=s, num_distractors=0,
+                                                    out_dir=tmp_path / str(s)))["objects"][-1]["attributes"]["pose"]
+             for s in range(4)} | {sd["attributes"]["pose"]}
+    assert poses == {"lying", "standing"}
+
+
+def _set_pose(sim, name, X):
+    from pydrake.math import RigidTransform
+    body = sim.plant.GetBodyByName("body_link", sim.instances[name])
+    sim.plant.SetFreeBodyPose(sim.plant_context, body, RigidTransform(X))
+
+
+def _distance_between(sim, name_a, name_b) -> float:
+    query = sim.scene_graph.get_query_output_port().Eval(sim.scene_graph.GetMyContextFromRoot(sim.context))
+    ids = {}
+    for name in (name_a, name_b):
+        body = sim.plant.GetBodyByName("body_link", sim.instances[name])
+        ids[name] = set(sim.plant.GetCollisionGeometriesForBody(body))
+    return min(query.ComputeSignedDistancePairClosestPoints(a, b).distance for a in ids[name_a] for b in ids[name_b])
+
+
+def test_cup_grasp_pinches_the_wall_and_place_poses_hang_the_cup_on_a_peg(scenes, sims):
+    truth = load_scene_ground_truth(scenes["cup_on_rack"])
+    sim = SceneSim(scenes["cup_on_rack"])  # its own: the cup is moved
+    cup, rack = _target(truth, "cup"), _target(truth, "drying rack")
+    X_WC = np.array(cup["X_WO"])
+    X_grasp = np.array(cup["task_poses"]["cup_grasp"][0])
+    radius = cup["dimensions"]["radius"]
+    assert abs(X_grasp[2, 2]) < 1e-6  # approach horizontal
+    for sign in (1, -1):  # both fingertips on the wall
+        tip = X_grasp[:3, 3] + sign * X_grasp[:3, 1] * radius
+        assert abs(_part_distance(sim, truth, cup["name"], "body", tip)) < 0.004
+    assert rack["holds"] == cup["name"] and len(rack["task_poses"]["cup_on_rack"]) >= 8
+    for X_place in map(np.array, rack["task_poses"]["cup_on_rack"][::4]):
+        X_WC_place = X_place @ np.linalg.inv(X_grasp) @ X_WC  # the held cup moves with the gripper
+        _set_pose(sim, cup["name"], X_WC_place)
+        assert _distance_between(sim, cup["name"], rack["name"]) > 0.0, "the hung cup penetrates the rack"
+        assert X_WC_place[2, 2] < -0.99  # upside down
+        tips = [np.array(f)[:3, 3] for f in rack["frames"].values()]
+        inner_bottom = X_WC_place[:3, 3] + X_WC_place[:3, 2] * cup["dimensions"]["bottom"]
+        assert min(np.linalg.norm(inner_bottom - t) for t in tips) < 0.005  # resting on a peg tip
+    _set_pose(sim, cup["name"], X_WC)
+
+
+def test_language_scenes_mix_mugs_and_out_of_distribution_objects(scenes):
+    truth = load_scene_ground_truth(scenes["language"])
+    mugs = [o for o in truth["objects"] if o["category"] == "mug"]
+    assert len(mugs) >= 2 and len({m["description"] for m in mugs}) == len(mugs)
+    assert {o["category"] for o in truth["objects"]} & {"tape", "marker", "spoon", "bowl"}
+
+
+def test_demo_role_uses_the_two_demo_instances_and_test_role_varies():
+    from f3rm_drake.scenes import build_objects
+    demo = [build_objects("mug_handle", s, 0, "demo")[0][0].description for s in (0, 1, 2)]
+    assert demo == ["a red ceramic mug", "a white ceramic mug", "a red ceramic mug"]
+    tests = {build_objects("mug_handle", s, 0, "test")[0][0].dims["radius"] for s in range(5)}
+    assert len(tests) == 5
 
 
 def test_bad_arguments_fail_clearly_and_leave_nothing(tmp_path):

@@ -42,14 +42,55 @@ DISTRACTORS: dict[str, Callable[[np.random.Generator], SceneObject]] = {
     "box": obj_lib.make_box,
     "can": obj_lib.make_can,
     "ball": obj_lib.make_ball,
+    "bowl": obj_lib.make_bowl,
+    **{key: obj_lib.drake_item(key) for key in obj_lib.DRAKE_ITEMS},
+}
+#: Out-of-distribution objects of the language protocol (paper Sec. 4.3).
+OOD_OBJECTS: dict[str, Callable[[np.random.Generator], SceneObject]] = {
+    "bowl": obj_lib.make_bowl,
+    "tape": obj_lib.make_tape,
+    "marker": obj_lib.make_marker,
+    "spoon": obj_lib.make_spoon,
 }
 
 
+def _pick(rng: np.random.Generator, makers: dict) -> Callable:
+    keys = sorted(makers)
+    return makers[keys[int(rng.integers(len(keys)))]]
+
+
+def _screwdriver_objects(rng: np.random.Generator, demo: int | None) -> list[SceneObject]:
+    """A screwdriver lying down, or standing in a welded holder (demo 0 stands, demo 1 lies)."""
+    standing = demo % 2 == 0 if demo is not None else bool(rng.random() < 0.5)
+    screwdriver = obj_lib.make_screwdriver(rng, demo, standing=standing)
+    if not standing:
+        return [screwdriver]
+    holder = obj_lib.make_holder(rng, screwdriver.dims["shaft_length"])
+    obj_lib.stand_in(holder, screwdriver)
+    return [holder, screwdriver]
+
+
 def _task_objects(family: str, rng: np.random.Generator, demo: int | None) -> list[SceneObject]:
-    """The objects a family's task is about (role 'target')."""
+    """The objects a family's task is about (role 'target'); welded ones first."""
     if family in ("mug_lip", "mug_handle"):
         return [obj_lib.make_mug(rng, demo)]
-    raise ValueError(f"task family {family!r} has no objects yet")
+    if family == "caterpillar_ear":
+        return [obj_lib.make_caterpillar(rng, demo)]
+    if family == "screwdriver_handle":
+        return _screwdriver_objects(rng, demo)
+    if family == "cup_on_rack":
+        cup = obj_lib.make_cup(rng, demo)
+        rack = obj_lib.make_rack(rng, demo, min_peg_height=cup.dims["height"] + 0.01)
+        return [rack, cup]
+    # language: mugs of different colours / materials, one other task object, OOD objects.
+    mugs: list[SceneObject] = []
+    while len(mugs) < 2:
+        mug = obj_lib.make_mug(rng)
+        if all(m.description != mug.description for m in mugs):
+            mugs.append(mug)
+    other = [obj_lib.make_caterpillar, obj_lib.make_cup,
+             lambda r: obj_lib.make_screwdriver(r)][int(rng.integers(3))](rng)
+    return mugs + [other] + [_pick(rng, OOD_OBJECTS)(rng) for _ in range(2)]
 
 
 def _footprint(obj: SceneObject, R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -74,9 +115,13 @@ def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
 def layout(objs: list[SceneObject], rng: np.random.Generator, tries: int = 400) -> list[np.ndarray]:
     """Random non-overlapping resting poses X_WO inside the workspace, in order."""
     placed: list[np.ndarray] = []
-    poses = []
+    poses: list[np.ndarray] = []
     ws_min, ws_max = frames.WORKSPACE_MIN[:2] + 0.01, frames.WORKSPACE_MAX[:2] - 0.01
     for obj in objs:
+        if obj.mount is not None:
+            parent, X_PO = obj.mount
+            poses.append(poses[objs.index(parent)] @ X_PO @ transform(None, (0, 0, -DROP)))
+            continue
         for _ in range(tries):
             R_rest = obj.rest[int(rng.integers(len(obj.rest)))]
             R = rot_z(float(rng.uniform(-np.pi, np.pi))) @ R_rest
@@ -88,7 +133,7 @@ def layout(objs: list[SceneObject], rng: np.random.Generator, tries: int = 400) 
                 continue
             if all(_separated(poly, other, CLEARANCE) for other in placed):
                 placed.append(poly)
-                poses.append(transform(R, (xy[0], xy[1], z + DROP)))
+                poses.append(transform(R, (xy[0], xy[1], z + (0.0 if obj.welded else DROP))))
                 break
         else:
             raise RuntimeError(f"could not place {obj.name} ({obj.description}) without overlap in "
@@ -103,9 +148,9 @@ def build_objects(family: str, seed: int, num_distractors: int, role: str) -> tu
     demo = seed if role == "demo" else None
     objs = _task_objects(family, rng, demo)
     roles = ["target"] * len(objs)
-    kinds = sorted(DISTRACTORS)
+    pool = {**DISTRACTORS, **OOD_OBJECTS} if family == "language" else DISTRACTORS
     for _ in range(num_distractors):
-        objs.append(DISTRACTORS[kinds[int(rng.integers(len(kinds)))]](rng))
+        objs.append(_pick(rng, pool)(rng))
         roles.append("distractor")
     counts: dict[str, int] = {}
     for obj in objs:
@@ -149,12 +194,30 @@ def _ground_truth(family, seed, num_distractors, role, objs, roles, poses) -> di
             "welded": obj.welded, "parts": parts, "dimensions": obj.dims,
             "frames": {k: X_WO @ X_OF for k, X_OF in obj.frames_O.items()},
             "task_poses": obj.task_poses(X_WO)})
+    _add_place_poses(objs, entries)
     return {"format": SCENE_FORMAT, "version": SCENE_VERSION,
             "scene": {"task_family": family, "seed": int(seed), "num_distractors": int(num_distractors),
                       "role": role, "directory": "."},
             "world_frame": "panda_link0", "directives": DIRECTIVES_FILE,
             "workspace": {"min": frames.WORKSPACE_MIN, "max": frames.WORKSPACE_MAX},
             "labels": labels, "objects": entries}
+
+
+def _add_place_poses(objs: list[SceneObject], entries: list[dict]) -> None:
+    """Racks get ``task_poses["cup_on_rack"]``: hang the scene's first cup (held by its
+    canonical ``cup_grasp``) upside down on each peg, pegs in order."""
+    cups = [(o, e) for o, e in zip(objs, entries) if "cup_grasp" in e["task_poses"]]
+    if not cups:
+        return
+    cup, cup_entry = cups[0]
+    X_WG_grasp = np.asarray(cup_entry["task_poses"]["cup_grasp"][0])
+    for obj, entry in zip(objs, entries):
+        tips = sorted(k for k in entry["frames"] if k.startswith("peg_") and k.endswith("_tip"))
+        if tips:
+            entry["task_poses"]["cup_on_rack"] = [
+                X for k in tips for X in obj_lib.place_on_peg_poses(
+                    np.asarray(entry["frames"][k]), np.asarray(cup_entry["X_WO"]), X_WG_grasp, cup.dims["bottom"])]
+            entry["holds"] = cup.name
 
 
 def _round_floats(obj):

@@ -26,7 +26,7 @@ COLORS = {
 MATERIALS = {
     "ceramic": (0.25, 0.0),
     "plastic": (0.45, 0.0),
-    "metal": (0.30, 0.75),
+    "metal": (0.30, 0.45),
     "glass": (0.05, 0.0),
     "wood": (0.75, 0.0),
     "rubber": (0.90, 0.0),

@@ -28,6 +28,7 @@ from f3rm_drake.scenes.shapes import (
     ring_of_boxes,
     rot_x,
     rot_y,
+    rot_z,
     sphere,
     transform,
     tube,
@@ -50,7 +51,8 @@ class SceneObject:
     ``rest`` lists resting rotations R_WO (before a random yaw); ``welded``
     objects (racks, holders) are fixed to the world; ``layout`` replaces the
     collision primitives for footprint / rest-height computations when the
-    collision geometry is a mesh (drake_models items).
+    collision geometry is a mesh (drake_models items); ``mount`` = (parent,
+    X_PO) places the object on a welded parent instead of on the table.
     """
 
     category: str
@@ -64,6 +66,7 @@ class SceneObject:
     welded: bool = False
     dims: dict = dataclasses.field(default_factory=dict)
     layout: list[Primitive] | None = None
+    mount: tuple["SceneObject", np.ndarray] | None = None
     name: str = ""
 
     def collision_primitives(self) -> list[Primitive]:
@@ -213,3 +216,332 @@ def make_ball(rng: np.random.Generator) -> SceneObject:
     part = Part("body", desc, "ball", prim.mesh(), **look(color, material), collision=[prim])
     return SceneObject("ball", desc, {"color": color, "material": material,
                                       "size": "small" if r < 0.032 else "large"}, [part], mass=0.06)
+
+
+def make_bowl(rng: np.random.Generator) -> SceneObject:
+    """A ceramic / plastic / metal bowl (a tapered wall of boxes on a foot)."""
+    material = choice(rng, ("ceramic", "plastic", "metal"))
+    color = "silver" if material == "metal" else choice(rng, DISTRACTOR_COLORS)
+    r_top, h = float(rng.uniform(0.055, 0.075)), float(rng.uniform(0.04, 0.06))
+    r_bot, t = 0.55 * r_top, 0.005
+    desc = f"a {color} {material} bowl"
+    mesh = revolve([[0, 0], [r_bot, 0], [r_top, h], [r_top - t, h], [r_bot - t, t], [0, t], [0, 0]])
+    prims = [cylinder(r_bot, t, (0, 0, 0.5 * t))] + ring_of_boxes(r_bot - t, r_bot, t, h, n=20,
+                                                                   r_in_top=r_top - t, r_out_top=r_top)
+    part = Part("body", desc, "bowl", mesh, **look(color, material), collision=prims)
+    frames_O = {"rim_center": transform(None, (0, 0, h))}
+
+    def task_poses(X_WO):  # the bowl is grasped like a mug by its lip (paper Sec. 4.3)
+        R, o = X_WO[:3, :3], X_WO[:3, 3]
+        radial = R @ np.array([-1.0, 0, 0])
+        p_W = o + R @ np.array([-(r_top - 0.5 * t), 0, h - RIM_GRASP_DEPTH])
+        return {"mug_lip": [gripper_pose(DOWN, radial, p_W)]}
+
+    return SceneObject("bowl", desc, {"color": color, "material": material,
+                                      "size": "small" if r_top < 0.065 else "large"}, [part], mass=0.25,
+                       frames_O=frames_O, task_poses=task_poses, dims={"radius": r_top, "height": h, "wall": t})
+
+
+#: drake_models items (visual, convex / soft collision mesh, category, description, attributes,
+#: mass, layout cylinder (radius, length, centre z) standing in for the mesh when laying out).
+DRAKE_ITEMS = {
+    "drake_bowl": ("dishes/assets/evo_bowl.gltf", "dishes/assets/evo_bowl_col.obj", "bowl", "a white plastic bowl",
+                   {"color": "white", "material": "plastic", "size": "large"}, 0.2, (0.0734, 0.0613, 0.0)),
+    "plate": ("dishes/assets/plate_8in.gltf", "dishes/assets/plate_8in_col.obj", "plate", "a white ceramic plate",
+              {"color": "white", "material": "ceramic", "size": "large"}, 0.375, (0.0981, 0.0178, 0.0091)),
+    "pepper": ("veggies/assets/yellow_bell_pepper_no_stem_low.gltf", "veggies/assets/yellow_bell_pepper_no_stem_low.vtk",
+               "pepper", "a yellow bell pepper", {"color": "yellow", "material": "vegetable", "size": "small"},
+               0.159, (0.0403, 0.0806, 0.0403)),
+}
+
+
+def drake_item(key: str) -> Callable[[np.random.Generator], SceneObject]:
+    """Maker of a drake_models item (bowl, plate, pepper) under our own label and description."""
+    visual, collision, category, desc, attributes, mass, (r, length, z) = DRAKE_ITEMS[key]
+
+    def make(rng: np.random.Generator) -> SceneObject:
+        part = Part("body", desc, category, None, mesh_url=f"package://drake_models/{visual}",
+                    collision_urls=[f"package://drake_models/{collision}"])
+        return SceneObject(category, desc, dict(attributes), [part], mass=mass, layout=[cylinder(r, length, (0, 0, z))])
+    make.__doc__ = f"The drake_models {key.replace('_', ' ')}."
+    return make
+
+
+def make_tape(rng: np.random.Generator) -> SceneObject:
+    """A roll of tape lying flat (out-of-distribution for the mug tasks)."""
+    kind, color = choice(rng, (("masking", "beige"), ("duct", "silver"), ("electrical", "black"),
+                               ("packing", "brown"), ("electrical", "blue")))
+    r_in, r_out = float(rng.uniform(0.022, 0.03)), float(rng.uniform(0.042, 0.055))
+    h = float(rng.uniform(0.02, 0.05))
+    desc = f"a roll of {color} {kind} tape"
+    mesh = revolve([[r_in, 0], [r_out, 0], [r_out, h], [r_in, h], [r_in, 0]])
+    part = Part("body", desc, "tape", mesh, **look(color, "paper" if kind == "masking" else "plastic"),
+                collision=ring_of_boxes(r_in, r_out, 0.0, h, n=16))
+    return SceneObject("tape", desc, {"color": color, "material": "tape",
+                                      "size": "small" if r_out < 0.048 else "large"}, [part], mass=0.12,
+                       dims={"inner_radius": r_in, "outer_radius": r_out, "height": h})
+
+
+def _hex_prism(circumradius: float, z0: float, z1: float) -> tuple[trimesh.Trimesh, list[Primitive]]:
+    """A hexagonal prism along z (visual) and three boxes whose union has it as its hull (collision).
+
+    Its flats face +-x (and +-60 deg), so lying on +x it rests on a flat.
+    """
+    a = np.deg2rad(30 + 60 * np.arange(6))
+    ring = np.stack([circumradius * np.cos(a), circumradius * np.sin(a)], 1)
+    pts = np.vstack([np.c_[ring, np.full(6, z0)], np.c_[ring, np.full(6, z1)]])
+    mesh = trimesh.convex.convex_hull(pts)
+    size = (2 * circumradius * np.cos(np.pi / 6), circumradius, z1 - z0)
+    mid = (0, 0, 0.5 * (z0 + z1))
+    prims = [box(size, mid, rot_z(k * np.pi / 3)) for k in range(3)]
+    return mesh, prims
+
+
+#: Rest rotation of a z-axis object lying on its +x flat (object z -> world x, +x -> down).
+LYING = rot_y(0.5 * np.pi)
+
+
+def make_marker(rng: np.random.Generator) -> SceneObject:
+    """A whiteboard marker lying down: barrel and cap parts."""
+    color = choice(rng, ("black", "blue", "red", "green"))
+    r, length, cap = float(rng.uniform(0.008, 0.011)), float(rng.uniform(0.11, 0.14)), 0.045
+    desc = f"a {color} whiteboard marker"
+    barrel_mesh, barrel_prims = _hex_prism(r, 0.0, length - cap)
+    cap_mesh, cap_prims = _hex_prism(r * 1.08, length - cap, length)
+    barrel = Part("barrel", f"the barrel of {desc}", "marker", barrel_mesh, **look("white", "plastic"),
+                  collision=barrel_prims)
+    cap_part = Part("cap", f"the cap of {desc}", "marker cap", cap_mesh, **look(color, "plastic"),
+                    collision=cap_prims)
+    return SceneObject("marker", desc, {"color": color, "material": "plastic", "size": "small"},
+                       [barrel, cap_part], mass=0.02, rest=[LYING],
+                       dims={"radius": r, "length": length})
+
+
+def make_spoon(rng: np.random.Generator) -> SceneObject:
+    """A metal / wooden spoon lying flat (a utensil, out of distribution)."""
+    material = choice(rng, ("metal", "wood", "plastic"))
+    color = {"metal": "silver", "wood": "brown"}.get(material, choice(rng, ("white", "red", "black")))
+    length = float(rng.uniform(0.13, 0.17))
+    bowl_r = (0.028, 0.018, 0.006)
+    handle_len = length - 2 * bowl_r[0]
+    desc = f"a {color} {material} spoon"
+    head = ellipsoid(bowl_r, (0.5 * handle_len + bowl_r[0] * 0.85, 0, bowl_r[2]))
+    handle = box((handle_len, 0.012, 0.004), (0, 0, 0.004))
+    parts = [Part("handle", f"the handle of {desc}", "spoon handle", handle.mesh(), **look(color, material),
+                  collision=[handle]),
+             Part("head", desc, "spoon", head.mesh(), **look(color, material), collision=[head])]
+    return SceneObject("spoon", desc, {"color": color, "material": material, "size": "small"}, parts, mass=0.04,
+                       dims={"length": length})
+
+
+# ----------------------------------------------------------------------------- cups and racks
+DEMO_CUPS = (dict(color="blue", material="plastic", radius=0.031, taper=0.005, height=0.088),
+             dict(color="white", material="paper", radius=0.033, taper=0.006, height=0.085))
+#: Gap between a peg tip and the inner bottom of a cup hung on it.
+PEG_CLEARANCE = 0.003
+
+
+def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
+    """A tapered cup without handle: body (wall + bottom) and rim parts."""
+    if demo is not None:
+        p = DEMO_CUPS[demo % len(DEMO_CUPS)]
+    else:
+        material = choice(rng, ("plastic", "paper", "ceramic", "glass"))
+        p = dict(color=choice(rng, MUG_COLORS), material=material, radius=float(rng.uniform(0.027, 0.034)),
+                 taper=float(rng.uniform(0.002, 0.007)), height=float(rng.uniform(0.075, 0.095)))
+    rt, h = p["radius"], p["height"]
+    rb, t, bottom, rim_h = rt - p["taper"], 0.003, 0.006, 0.012
+    r_at = lambda z: rb + (rt - rb) * z / h  # noqa: E731 (outer radius at height z)
+    desc = f"a {p['color']} {p['material']} cup"
+    style = look(p["color"], p["material"])
+    zr = h - rim_h
+    body_mesh = revolve([[0, 0], [rb, 0], [r_at(zr), zr], [r_at(zr) - t, zr], [rb - t, bottom], [0, bottom], [0, 0]])
+    body = Part("body", desc, "cup", body_mesh, **style,
+                collision=[cylinder(rb, bottom, (0, 0, 0.5 * bottom))]
+                + ring_of_boxes(rb - t, rb, bottom, zr, n=16, r_in_top=r_at(zr) - t, r_out_top=r_at(zr)))
+    rim_mesh = revolve([[r_at(zr) - t, zr], [r_at(zr), zr], [rt, h], [rt - t, h], [r_at(zr) - t, zr]])
+    rim = Part("rim", f"the rim of {desc}", "cup rim", rim_mesh, **style,
+               collision=ring_of_boxes(r_at(zr) - t, r_at(zr), zr, h, n=16, r_in_top=rt - t, r_out_top=rt))
+    z_grasp = 0.6 * h
+
+    def task_poses(X_WO):
+        R, o = X_WO[:3, :3], X_WO[:3, 3]
+        p_W = o + R @ np.array([0, 0, z_grasp])
+        toward = _horizontal(p_W)  # approach from the robot's side
+        poses = []
+        for yaw in np.deg2rad([0, 30, -30]):
+            approach = rot_z(yaw) @ toward
+            poses.append(gripper_pose(approach, np.cross(UP, approach), p_W))
+        return {"cup_grasp": poses}
+
+    return SceneObject("cup", desc, {"color": p["color"], "material": p["material"],
+                                     "size": "small" if rt * h < 0.0027 else "large"}, [body, rim], mass=0.08,
+                       frames_O={"rim_center": transform(None, (0, 0, h))}, task_poses=task_poses,
+                       dims={"radius": rt, "bottom_radius": rb, "height": h, "wall": t, "bottom": bottom,
+                             "grasp_height": z_grasp})
+
+
+def make_rack(rng: np.random.Generator, demo: int | None = None, min_peg_height: float = 0.1) -> SceneObject:
+    """A drying rack (welded): a base and 2-3 cylindrical or square pegs, each peg its own part."""
+    if demo is not None:
+        shape, n, height, size, color, material = "cylindrical", 3, 0.12, 0.008, "brown", "wood"
+    else:
+        shape = choice(rng, ("cylindrical", "square"))
+        n = int(rng.integers(2, 4))
+        height = float(rng.uniform(max(min_peg_height, 0.1), 0.14))
+        size = float(rng.uniform(0.006, 0.009))
+        color, material = choice(rng, (("brown", "wood"), ("beige", "wood"), ("white", "plastic"),
+                                       ("black", "metal"), ("grey", "plastic")))
+    spacing, base = 0.1, (0.1 * n + 0.04, 0.1, 0.02)
+    desc = f"a {color} {material} drying rack with {shape} pegs"
+    style = look(color, material)
+    base_prim = box(base, (0, 0, 0.5 * base[2]))
+    parts = [Part("base", desc, "drying rack", base_prim.mesh(), **style, collision=[base_prim])]
+    frames_O = {}
+    for i in range(n):
+        x = (i - 0.5 * (n - 1)) * spacing
+        z_mid = base[2] + 0.5 * height
+        if shape == "cylindrical":
+            prim = cylinder(size, height + 0.002, (x, 0, z_mid - 0.001))
+            mesh = trimesh.creation.cylinder(radius=size, height=height, sections=32,
+                                             transform=transform(None, (x, 0, z_mid)))
+        else:
+            prim = box((2 * size, 2 * size, height + 0.002), (x, 0, z_mid - 0.001))
+            mesh = trimesh.creation.box(extents=(2 * size, 2 * size, height), transform=transform(None, (x, 0, z_mid)))
+        parts.append(Part(f"peg_{i}", f"a {shape} peg of {desc}", "rack peg", mesh, **style, collision=[prim]))
+        frames_O[f"peg_{i}_tip"] = transform(None, (x, 0, base[2] + height))
+    return SceneObject("drying rack", desc, {"color": color, "material": material,
+                                             "size": "large" if n == 3 else "small", "pegs": shape},
+                       parts, mass=1.0, frames_O=frames_O, welded=True,
+                       dims={"peg_height": height, "peg_half_width": size, "pegs": n, "base": list(base)})
+
+
+def place_on_peg_poses(X_WTip: np.ndarray, X_WCup: np.ndarray, X_WG_grasp: np.ndarray,
+                       cup_bottom: float) -> list[np.ndarray]:
+    """X_WG that hangs a cup held by ``X_WG_grasp`` upside down on a peg tip (several yaws)."""
+    X_CG = np.linalg.inv(X_WCup) @ X_WG_grasp
+    poses = []
+    for yaw in np.deg2rad([0, 90, 180, 270]):
+        X_TipC = transform(rot_z(yaw) @ rot_x(np.pi), (0, 0, cup_bottom + PEG_CLEARANCE))
+        poses.append(X_WTip @ X_TipC @ X_CG)
+    return poses
+
+
+# ----------------------------------------------------------------------------- caterpillar
+DEMO_CATERPILLARS = (dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.014),
+                     dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.014))
+
+
+def make_caterpillar(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
+    """A plush caterpillar: body segments, a head and two ears (each ear its own part)."""
+    if demo is not None:
+        p = DEMO_CATERPILLARS[demo % len(DEMO_CATERPILLARS)]
+    else:
+        body_color = choice(rng, ("green", "orange", "purple", "blue", "yellow", "pink", "teal"))
+        p = dict(body=body_color, ears=choice(rng, [c for c in ("yellow", "red", "white", "orange", "blue", "pink")
+                                                    if c != body_color]),
+                 segments=int(rng.integers(4, 7)), radius=float(rng.uniform(0.015, 0.021)),
+                 ear_w=float(rng.uniform(0.010, 0.014)), ear_h=float(rng.uniform(0.012, 0.016)))
+    rs, n = p["radius"], p["segments"]
+    spacing, rh = 1.45 * rs, 1.3 * rs
+    desc = f"a {p['body']} plush caterpillar toy"
+    xs = (np.arange(n) - n) * spacing  # body behind the head at x = 0
+    seg = [sphere(rs, (x, 0, rs)) for x in xs]
+    length = -xs[0]
+    belly = box((length, rs, 0.006), (xs[0] + 0.5 * length, 0, 0.003))
+    body_mesh = trimesh.util.concatenate([s.mesh() for s in seg] + [belly.mesh()])
+    body = Part("body", desc, "caterpillar", body_mesh, **look(p["body"], "plush"), collision=seg + [belly])
+    head_prim = sphere(rh, (0, 0, rh))
+    head = Part("head", f"the head of {desc}", "caterpillar head", head_prim.mesh(), **look(p["body"], "plush"),
+                collision=[head_prim])
+    eyes = [sphere(0.22 * rh, (0.8 * rh, s * 0.4 * rh, 1.3 * rh)) for s in (1.0, -1.0)]
+    eye_part = Part("eyes", f"the eyes of {desc}", "caterpillar eyes", primitives_mesh(eyes),
+                    **look("black", "plastic"), collision=eyes)
+    parts, frames_O = [body, head, eye_part], {}
+    ear_z = 1.75 * rh + 0.6 * p["ear_h"]
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        centre = (0.0, sign * (0.35 * rh + p["ear_w"]), ear_z)
+        prim = ellipsoid((0.006, p["ear_w"], p["ear_h"]), centre, rot_x(-sign * np.deg2rad(20)))
+        parts.append(Part(f"ear_{side}", f"the ear of {desc}", "caterpillar ear", prim.mesh(),
+                          **look(p["ears"], "plush"), collision=[prim]))
+        frames_O[f"ear_{side}"] = transform(None, centre)
+
+    def task_poses(X_WO):
+        R, o = X_WO[:3, :3], X_WO[:3, 3]
+        forward = R @ np.array([1.0, 0, 0])
+        return {"caterpillar_ear": [gripper_pose(DOWN, forward, X_WO[:3, :3] @ frames_O[k][:3, 3] + o)
+                                    for k in ("ear_left", "ear_right")]}
+
+    return SceneObject("caterpillar", desc, {"color": p["body"], "material": "plush",
+                                             "size": "small" if n * rs < 0.09 else "large", "ears": p["ears"]},
+                       parts, mass=0.08, frames_O=frames_O, task_poses=task_poses,
+                       dims={"segment_radius": rs, "head_radius": rh, "ear_height": p["ear_h"]})
+
+
+# ----------------------------------------------------------------------------- screwdrivers
+DEMO_SCREWDRIVERS = (dict(color="red", material="plastic", radius=0.015, handle=0.095, shaft=0.11),
+                     dict(color="yellow", material="plastic", radius=0.016, handle=0.1, shaft=0.12))
+
+
+def make_screwdriver(rng: np.random.Generator, demo: int | None = None, standing: bool = False) -> SceneObject:
+    """A screwdriver: hexagonal handle and metal shaft parts; lying, or standing (shaft down)."""
+    if demo is not None:
+        p = DEMO_SCREWDRIVERS[demo % len(DEMO_SCREWDRIVERS)]
+    else:
+        p = dict(color=choice(rng, ("red", "yellow", "blue", "black", "green", "orange")),
+                 material=choice(rng, ("plastic", "rubber", "wood")), radius=float(rng.uniform(0.012, 0.018)),
+                 handle=float(rng.uniform(0.08, 0.11)), shaft=float(rng.uniform(0.07, 0.14)))
+    color = "brown" if p["material"] == "wood" else p["color"]
+    R_h, Lh, Ls, rs = p["radius"], p["handle"], p["shaft"], 0.0035
+    desc = f"a {color} screwdriver"
+    handle_mesh, handle_prims = _hex_prism(R_h, 0.0, Lh)
+    shaft_prim = cylinder(rs, Ls, (0, 0, Lh + 0.5 * Ls))
+    tip = box((0.0015, 2 * rs, 0.008), (0, 0, Lh + Ls - 0.004))
+    shaft_mesh = trimesh.util.concatenate([trimesh.creation.cylinder(radius=rs, height=Ls - 0.008, sections=20,
+                                                                     transform=transform(None, (0, 0, Lh + 0.5 * (Ls - 0.008)))),
+                                           tip.mesh()])
+    parts = [Part("handle", f"the handle of {desc}", "screwdriver handle", handle_mesh, **look(color, p["material"]),
+                  collision=handle_prims),
+             Part("shaft", f"the shaft of {desc}", "screwdriver shaft", shaft_mesh, **look("silver", "metal"),
+                  collision=[shaft_prim])]
+
+    def task_poses(X_WO):
+        R, o = X_WO[:3, :3], X_WO[:3, 3]
+        axis = R @ np.array([0, 0, 1.0])
+        if standing:
+            p_W = o + R @ np.array([0, 0, 0.025])
+            return {"screwdriver_handle": [gripper_pose(DOWN, R @ np.array([1.0, 0, 0]), p_W),
+                                           gripper_pose(DOWN, R @ np.array([0, 1.0, 0]), p_W)]}
+        side = np.cross(UP, axis)
+        return {"screwdriver_handle": [gripper_pose(DOWN, side, o + R @ np.array([0, 0, f * Lh]))
+                                       for f in (0.5, 0.35, 0.65)]}
+
+    return SceneObject("screwdriver", desc, {"color": color, "material": p["material"],
+                                             "size": "small" if Lh + Ls < 0.19 else "large",
+                                             "pose": "standing" if standing else "lying"},
+                       parts, mass=0.1, rest=[rot_x(np.pi) if standing else LYING],
+                       frames_O={"handle_center": transform(None, (0, 0, 0.5 * Lh))}, task_poses=task_poses,
+                       dims={"handle_radius": R_h, "handle_length": Lh, "shaft_length": Ls})
+
+
+def make_holder(rng: np.random.Generator, shaft_length: float) -> SceneObject:
+    """A welded screwdriver stand: a plate with a hole, on two legs, taller than the shaft."""
+    color, material = choice(rng, (("brown", "wood"), ("black", "plastic"), ("grey", "metal")))
+    height, side, hole, plate = shaft_length + 0.015, 0.07, 0.014, 0.012
+    desc = f"a {color} {material} screwdriver holder"
+    z = height - 0.5 * plate
+    w = 0.5 * (side - hole)
+    prims = [box((w, side, plate), (s * (0.5 * hole + 0.5 * w), 0, z)) for s in (1, -1)]
+    prims += [box((hole, w, plate), (0, s * (0.5 * hole + 0.5 * w), z)) for s in (1, -1)]
+    prims += [box((side, 0.01, height - plate), (0, s * (0.5 * side - 0.005), 0.5 * (height - plate))) for s in (1, -1)]
+    part = Part("stand", desc, "screwdriver holder", trimesh.util.concatenate([q.mesh() for q in prims]),
+                **look(color, material), collision=prims)
+    obj = SceneObject("screwdriver holder", desc, {"color": color, "material": material, "size": "small"},
+                      [part], mass=0.5, welded=True, dims={"height": height})
+    return obj
+
+
+def stand_in(holder: SceneObject, screwdriver: SceneObject) -> None:
+    """Mounts a standing screwdriver in a holder: shaft down the hole, handle on the plate."""
+    screwdriver.mount = (holder, transform(rot_x(np.pi), (0, 0, holder.dims["height"]
+                                                          + screwdriver.dims["handle_length"])))

@@ -25,6 +25,8 @@ SCENE_PACKAGE = "f3rm_scene"
 BODY_LINK = "body_link"
 #: glTF is y-up; Drake turns it z-up, so meshes are stored rotated by -90 deg about x.
 _GLTF_FROM_DRAKE = transform(rot_x(-0.5 * np.pi))
+#: Surface normals are smoothed across edges flatter than this (radians).
+SMOOTH_ANGLE = np.deg2rad(35.0)
 #: Contact parameters of every object collision piece.
 FRICTION = (0.9, 0.8)
 POINT_CONTACT_STIFFNESS = 2.0e4
@@ -52,7 +54,7 @@ def _sdf_pose(X: np.ndarray) -> str:
 
 def gltf_bytes(part: Part) -> bytes:
     """One self-contained glTF (embedded buffer) of a part's mesh with its PBR look."""
-    mesh = part.mesh.copy()
+    mesh = trimesh.graph.smooth_shade(part.mesh, angle=SMOOTH_ANGLE)  # sharp profile edges stay sharp
     mesh.apply_transform(_GLTF_FROM_DRAKE)
     mesh.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
         baseColorFactor=[float(c) for c in part.rgba], roughnessFactor=float(part.roughness),
@@ -68,7 +70,7 @@ def _geometry_xml(prim: Primitive) -> str:
         return f"<cylinder><radius>{s[0]:.6g}</radius><length>{s[1]:.6g}</length></cylinder>"
     if prim.kind == "sphere":
         return f"<sphere><radius>{s[0]:.6g}</radius></sphere>"
-    return f"<drake:ellipsoid><drake:a>{s[0]:.6g}</drake:a><drake:b>{s[1]:.6g}</drake:b><drake:c>{s[2]:.6g}</drake:c></drake:ellipsoid>"
+    return f"<drake:ellipsoid><a>{s[0]:.6g}</a><b>{s[1]:.6g}</b><c>{s[2]:.6g}</c></drake:ellipsoid>"
 
 
 _PROXIMITY = (f"<drake:proximity_properties><drake:rigid_hydroelastic/>"
@@ -78,6 +80,13 @@ _PROXIMITY = (f"<drake:proximity_properties><drake:rigid_hydroelastic/>"
               f"<drake:point_contact_stiffness>{POINT_CONTACT_STIFFNESS:g}</drake:point_contact_stiffness>"
               f"<drake:hunt_crossley_dissipation>5</drake:hunt_crossley_dissipation>"
               f"</drake:proximity_properties>")
+
+
+_SOFT_PROXIMITY = (f"<drake:proximity_properties><drake:compliant_hydroelastic/>"
+                   f"<drake:hydroelastic_modulus>1e7</drake:hydroelastic_modulus>"
+                   f"<drake:hunt_crossley_dissipation>10</drake:hunt_crossley_dissipation>"
+                   f"<drake:mu_dynamic>{FRICTION[1]}</drake:mu_dynamic>"
+                   f"<drake:mu_static>{FRICTION[0]}</drake:mu_static></drake:proximity_properties>")
 
 
 def inertia(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
@@ -105,8 +114,12 @@ def object_sdf(obj: SceneObject, mesh_files: dict[str, str]) -> str:
             lines.append(f'      <collision name="{part.name}_collision_{i}">{_sdf_pose(prim.X)}'
                          f"<geometry>{_geometry_xml(prim)}</geometry>{_PROXIMITY}</collision>")
         for i, url in enumerate(part.collision_urls):
-            lines.append(f'      <collision name="{part.name}_collision_mesh_{i}"><geometry><mesh><uri>{url}</uri>'
-                         f"<drake:declare_convex/></mesh></geometry>{_PROXIMITY}</collision>")
+            if url.endswith(".vtk"):  # a tetrahedral mesh: soft (compliant) hydroelastic, as drake_models has it
+                lines.append(f'      <collision name="{part.name}_collision_{i}"><geometry><mesh><uri>{url}</uri>'
+                             f"</mesh></geometry>{_SOFT_PROXIMITY}</collision>")
+            else:
+                lines.append(f'      <collision name="{part.name}_collision_{i}"><geometry><mesh><uri>{url}</uri>'
+                             f"<drake:declare_convex/></mesh></geometry>{_PROXIMITY}</collision>")
     lines += ["    </link>", "  </model>", "</sdf>", ""]
     return "\n".join(lines)
 

@@ -157,41 +157,61 @@ def revolve(profile: Sequence[Sequence[float]], sections: int = 48) -> trimesh.T
     return mesh
 
 
+def sweep(points: np.ndarray, section: np.ndarray) -> trimesh.Trimesh:
+    """A bar swept along a polyline in the xz plane with a (k, 2) cross-section (x: in-plane normal, y).
+
+    Corners are mitred (the section is stretched by 1/cos of half the turn) and
+    both ends are capped, so the mesh is closed.
+    """
+    points = np.asarray(points, dtype=float)
+    section = np.asarray(section, dtype=float)
+    y = np.array([0.0, 1.0, 0.0])
+    d = np.diff(points, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    tangents = np.vstack([d[:1], d[:-1] + d[1:], d[-1:]])
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    miter = np.ones(len(points))
+    miter[1:-1] = 1.0 / np.maximum(np.einsum("ij,ij->i", d[:-1], tangents[1:-1]), 0.3)
+    rings = []
+    for p, t, m in zip(points, tangents, miter):
+        x = np.cross(y, t)
+        rings.append(p + np.outer(section[:, 0] * m, x) + np.outer(section[:, 1], y))
+    verts = np.vstack(rings + [points[:1], points[-1:]])
+    n, k = len(points), len(section)
+    faces = []
+    for i in range(n - 1):
+        for j in range(k):
+            a, b = i * k + j, i * k + (j + 1) % k
+            faces += [[a, b, b + k], [a, b + k, a + k]]
+    start, end = n * k, n * k + 1
+    for j in range(k):
+        faces += [[start, (j + 1) % k, j], [end, (n - 1) * k + j, (n - 1) * k + (j + 1) % k]]
+    mesh = trimesh.Trimesh(verts, np.array(faces), process=True)
+    mesh.fix_normals()
+    return mesh
+
+
 def tube(points: np.ndarray, section: str, radius: float, width: float | None = None,
          ) -> tuple[trimesh.Trimesh, list[Primitive]]:
-    """A handle-like bar along a polyline: visual mesh and collision boxes.
+    """A handle-like bar along a polyline in the xz plane: swept visual mesh and collision boxes.
 
-    ``section`` "round" (radius) or "flat" (radial ``radius`` x width across
-    the polyline's plane). The polyline lies in the object's xz plane.
+    ``section`` "round" (radius) or "flat" (2 radius in the plane x ``width`` across it).
     """
     points = np.asarray(points, dtype=float)
     width = 2.0 * radius if width is None else width
-    meshes, prims = [], []
+    if section == "round":
+        a = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+        outline = np.stack([radius * np.cos(a), radius * np.sin(a)], 1)
+    else:
+        outline = np.array([[radius, 0.5 * width], [-radius, 0.5 * width], [-radius, -0.5 * width],
+                            [radius, -0.5 * width]])
+    prims = []
     for a, b in zip(points[:-1], points[1:]):
-        d = b - a
-        length = float(np.linalg.norm(d))
-        # Segment frame: z along the segment, y = object y (the plane normal).
-        z = d / length
+        length = float(np.linalg.norm(b - a))
+        z = (b - a) / length
         y = np.array([0.0, 1.0, 0.0])
-        x = np.cross(y, z)
-        R = np.column_stack([x, y, z])
-        mid = 0.5 * (a + b)
-        prims.append(box((2.0 * radius, width, length + radius), mid, R))
-        if section == "round":
-            seg = trimesh.creation.cylinder(radius=radius, height=length, sections=20)
-        else:
-            seg = trimesh.creation.box(extents=(2.0 * radius, width, length))
-        seg.apply_transform(transform(R, mid))
-        meshes.append(seg)
-    for p in points[1:-1] if section == "round" else []:
-        joint = trimesh.creation.icosphere(subdivisions=2, radius=radius)
-        joint.apply_translation(p)
-        meshes.append(joint)
-    if section != "round":  # fill the corners of a flat bar
-        for p in points[1:-1]:
-            meshes.append(trimesh.creation.box(extents=(2.0 * radius, width, 2.0 * radius),
-                                               transform=transform(None, p)))
-    return trimesh.util.concatenate(meshes), prims
+        prims.append(box((2.0 * radius, width, length + radius), 0.5 * (a + b), np.column_stack([np.cross(y, z), y, z])))
+    return sweep(points, outline), prims
 
 
 def primitives_mesh(prims: Sequence[Primitive]) -> trimesh.Trimesh:
