@@ -135,6 +135,33 @@ def build_world_plant(plant: MultibodyPlant, scene_graph, add_objects: ObjectAdd
     return world, objects
 
 
+def free_bodies(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list:
+    """Bodies of ``instance`` that are no joint's child (before ``Finalize``: they will float)."""
+    children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(instance)}
+    return [plant.get_body(b) for b in plant.GetBodyIndices(instance) if b not in children]
+
+
+def body_key(plant: MultibodyPlant, body) -> str:
+    """``model instance::body`` name, unique within a plant."""
+    return f"{plant.GetModelInstanceName(body.model_instance())}::{body.name()}"
+
+
+def place_objects(plant: MultibodyPlant, objects: dict[str, ModelInstanceIndex],
+                  poses: dict[str, RigidTransform] | None, weld: set[str] | None) -> None:
+    """Puts each object's free bodies at ``poses[body_key]`` (default: where the scene
+    put them), welded to the world if ``weld`` is None or names the object, else
+    floating. Call before ``Finalize``."""
+    for name, instance in objects.items():
+        for body in free_bodies(plant, instance):
+            X_WB = (poses or {}).get(body_key(plant, body))
+            if X_WB is None:
+                X_WB = plant.GetDefaultFloatingBaseBodyPose(body)
+            if weld is None or name in weld:
+                plant.WeldFrames(plant.world_frame(), body.body_frame(), X_WB)
+            else:
+                plant.SetDefaultFloatingBaseBodyPose(body, X_WB)
+
+
 class PlanCommander(LeafSystem):
     """Plays the current plan: desired arm state (the arm trajectory's first 7 rows,
     padded to 9 q + 9 v with the finger command for the controller) and the
@@ -239,10 +266,14 @@ class Station:
 
 
 def build_station(add_objects: ObjectAdder | None, config: StationConfig | None = None,
-                  meshcat: Meshcat | None = None, q_start: np.ndarray = Q_HOME) -> Station:
+                  meshcat: Meshcat | None = None, q_start: np.ndarray = Q_HOME,
+                  poses: dict[str, RigidTransform] | None = None, weld: set[str] = frozenset(),
+                  ) -> Station:
     """Builds the Panda station diagram with ``add_objects``' scene and a simulator.
 
-    Object free bodies start at their default (settled) poses; the arm at
+    Objects start at ``poses`` (by ``body_key``; default: the scene's settled
+    poses); those named in ``weld`` are welded there (objects far from the
+    hand, so the simulation skips their resting contacts); the arm starts at
     ``q_start`` with the hand open.
     """
     config = config or StationConfig()
@@ -252,6 +283,7 @@ def build_station(add_objects: ObjectAdder | None, config: StationConfig | None 
                              discrete_contact_approximation=config.discrete_contact_approximation),
         builder)
     world, objects = build_world_plant(plant, scene_graph, add_objects)
+    place_objects(plant, objects, poses, set(weld))
     plant.Finalize()
     exclude_hand_self_collisions(plant, scene_graph, world.panda)
     plant.set_name("plant")

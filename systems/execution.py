@@ -26,6 +26,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from f3rm_drake.io import read_json
 from f3rm_drake.systems.controllers import (
     ARM_DOFS,
+    Q_HOME,
     BIN_CENTER,
     BIN_SIZE,
     FINGER_BODIES,
@@ -33,13 +34,12 @@ from f3rm_drake.systems.controllers import (
     ObjectAdder,
     Station,
     StationConfig,
+    body_key,
     build_station,
 )
 from f3rm_drake.systems.planning import (
     PlanningConfig,
     ScenePlanner,
-    body_key,
-    free_bodies,
     gripper_offset,
     lifted,
 )
@@ -75,6 +75,9 @@ class ExecutionConfig:
     lip_depth: float = 0.03
     #: Objects within this distance of the grasp point may touch the hand on approach.
     grasp_contact_radius: float = 0.03
+    #: Objects within this distance of the executed pose are simulated free; the
+    #: others are welded where they lie (their resting contacts cost most of the time).
+    free_radius: float = 0.12
 
 
 @dataclasses.dataclass
@@ -146,37 +149,69 @@ class Contact:
 
 
 class Trial:
-    """A station on one scene; runs grasp / place / bin-drop trials in a row."""
+    """Runs grasp / place / bin-drop trials in a row on one scene.
+
+    Each grasp or place starts a fresh station in the current state (object
+    poses and arm configuration carried over from the last one), with the
+    objects near the executed pose free and the rest welded where they lie.
+    """
 
     def __init__(self, scene: TrialScene, config: ExecutionConfig | None = None,
                  meshcat: Meshcat | None = None) -> None:
         self.scene = scene
         self.config = config or ExecutionConfig()
         self.meshcat = meshcat
-        self.station: Station = build_station(scene.add_objects, self.config.station, meshcat)
+        #: Object body poses by ``body_key`` (empty: the scene's settled poses).
+        self.poses: dict[str, RigidTransform] = {}
+        self.q_arm = Q_HOME.copy()
+        self.station: Station | None = None
+        #: Self-contained Meshcat HTML of each finished station (with a meshcat).
+        self.recordings: list[str] = []
+
+    def start_station(self, planner: ScenePlanner, points_W: Sequence[np.ndarray]) -> None:
+        """Builds the station for the next motion: objects within ``free_radius`` of
+        ``points_W`` are free, the rest welded; records to Meshcat when given."""
+        self.finish_station()
+        free = set()
+        for p in points_W:
+            free.update(self.objects_near(planner, p, self.config.free_radius))
+        weld = set(planner.objects) - free
+        if self.meshcat is not None:
+            self.meshcat.Delete()
+        self.station = build_station(self.scene.add_objects, self.config.station, self.meshcat,
+                                     q_start=self.q_arm, poses=self.poses, weld=weld)
         plant = self.station.plant
-        self._object_of_body = {}
-        for name, instance in self.station.objects.items():
-            for b in plant.GetBodyIndices(instance):
-                self._object_of_body[b] = name
+        self._object_of_body = {b: name for name, inst in self.station.objects.items()
+                                for b in plant.GetBodyIndices(inst)}
         self._finger_bodies = {plant.GetBodyByName(n, self.station.world.panda).index(): n
                                for n in FINGER_BODIES}
+        if self.station.visualizer is not None:
+            self.station.visualizer.StartRecording()
         self.station.advance_to(self.config.settle_time)
+
+    def finish_station(self) -> None:
+        """Keeps the state the station ended in and its recording."""
+        if self.station is None:
+            return
+        self.poses = self._body_poses()
+        self.q_arm = self.station.panda_positions()[:ARM_DOFS]
+        if self.station.visualizer is not None:
+            self.station.visualizer.StopRecording()
+            self.station.visualizer.PublishRecording()
+            self.recordings.append(self.meshcat.StaticHtml())
+        self.station = None
 
     # -- state of the simulation ----------------------------------------------
     def object_poses(self) -> dict[str, RigidTransform]:
-        """Current pose of every object's free (root) body, keyed by object name."""
+        """Current pose of every object's first body, keyed by object name."""
         plant, ctx = self.station.plant, self.station.plant_context
-        out = {}
-        for name, instance in self.station.objects.items():
-            bodies = free_bodies(plant, instance) or [plant.get_body(plant.GetBodyIndices(instance)[0])]
-            out[name] = plant.EvalBodyPoseInWorld(ctx, bodies[0])
-        return out
+        return {name: plant.EvalBodyPoseInWorld(ctx, plant.get_body(plant.GetBodyIndices(inst)[0]))
+                for name, inst in self.station.objects.items()}
 
     def _body_poses(self) -> dict[str, RigidTransform]:
         plant, ctx = self.station.plant, self.station.plant_context
-        return {body_key(plant, b): plant.EvalBodyPoseInWorld(ctx, b)
-                for inst in self.station.objects.values() for b in free_bodies(plant, inst)}
+        return {body_key(plant, plant.get_body(b)): plant.EvalBodyPoseInWorld(ctx, plant.get_body(b))
+                for inst in self.station.objects.values() for b in plant.GetBodyIndices(inst)}
 
     def finger_contacts(self) -> list[Contact]:
         """Contacts between the fingers and scene objects right now."""
@@ -229,16 +264,17 @@ class Trial:
     # -- planning ---------------------------------------------------------------
     def planner(self) -> ScenePlanner:
         """A planner on the scene as it is now (objects welded where they lie)."""
-        return ScenePlanner(self.scene.add_objects, self._body_poses(), self.config.planning)
+        poses = self._body_poses() if self.station is not None else self.poses
+        return ScenePlanner(self.scene.add_objects, poses, self.config.planning)
 
-    def objects_near(self, planner: ScenePlanner, p_W: np.ndarray) -> list[str]:
-        """Objects with collision geometry within ``grasp_contact_radius`` of ``p_W``."""
+    def objects_near(self, planner: ScenePlanner, p_W: np.ndarray, radius: float) -> list[str]:
+        """Objects with collision geometry within ``radius`` of ``p_W``."""
         sg = planner.diagram.scene_graph()
         sg_context = sg.GetMyContextFromRoot(planner._context)
         query: QueryObject = sg.get_query_output_port().Eval(sg_context)
         inspector = query.inspector()
         near = set()
-        for d in query.ComputeSignedDistanceToPoint(p_W, self.config.grasp_contact_radius):
+        for d in query.ComputeSignedDistanceToPoint(np.asarray(p_W, float), radius):
             body = planner.plant.GetBodyFromFrameId(inspector.GetFrameId(d.id_G))
             for name, instance in planner.objects.items():
                 if body.model_instance() == instance:
@@ -249,10 +285,13 @@ class Trial:
                    ) -> tuple[dict | None, str]:
         """Pre-grasp, grasp and lift configurations and the path there; (None, why) if infeasible."""
         cfg = self.config.planning
-        q_pre = planner.solve_ik(gripper_offset(X_WG, -cfg.pregrasp_distance), q_start)
-        if q_pre is None:
+        for distance in (cfg.pregrasp_distance, *cfg.pregrasp_fallbacks):
+            q_pre = planner.solve_ik(gripper_offset(X_WG, -distance), q_start)
+            if q_pre is not None:
+                break
+        else:
             return None, "no IK for the pre-grasp"
-        contact = self.objects_near(planner, X_WG.translation())
+        contact = self.objects_near(planner, X_WG.translation(), self.config.grasp_contact_radius)
         with planner.allowing_contact(contact):
             q_grasp = planner.solve_ik(X_WG, q_pre)
             if q_grasp is None:
@@ -297,17 +336,20 @@ class Trial:
         now = self.object_poses()
         return {n: float(now[n].translation()[2] - start[n].translation()[2]) for n in start}
 
-    def grasp(self, grasps: Sequence, task: str, target: str | None) -> TrialOutcome:
+    def grasp(self, grasps: Sequence, task: str, target: str | None,
+              free_points: Sequence[np.ndarray] = ()) -> TrialOutcome:
         """Plans and executes the first feasible of the ranked ``grasps`` (4x4 X_WG
         each) and judges it for ``task`` on object ``target``; the hand keeps
-        holding whatever it lifted."""
+        holding whatever it lifted (the station stays live for ``carry``).
+        Objects near ``free_points`` are simulated free as well."""
         cfg = self.config
         outcome = TrialOutcome(False, "no candidate", task, target)
         if len(grasps) == 0:
             return outcome
         t0 = time.perf_counter()
+        self.finish_station()
         planner = self.planner()
-        q_now = self.station.panda_positions()[:ARM_DOFS]
+        q_now = self.q_arm
         plan = None
         for i, X in enumerate(list(grasps)[:cfg.max_candidates]):
             plan, why = self.plan_grasp(planner, RigidTransform(np.asarray(X, float)), q_now)
@@ -320,6 +362,8 @@ class Trial:
             outcome.reason = "no plan"
             return outcome
         t0 = time.perf_counter()
+        X_WG = RigidTransform(np.asarray(outcome.X_WG))
+        self.start_station(planner, [X_WG.translation(), *free_points])
         start = self.object_poses()
         to_pre, approach = plan["to_pregrasp"], plan["approach"]
         close_start = (to_pre.end_time() - to_pre.start_time()) + (approach.end_time() - approach.start_time())
@@ -406,7 +450,8 @@ class Trial:
         q_pre = planner.solve_ik(gripper_offset(X_WG, -pre_distance), q_now)
         if q_pre is None:
             return "no IK for the pre-place"
-        with planner.allowing_contact(self.objects_near(planner, X_WG.translation())):
+        with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
+                                                        self.config.grasp_contact_radius)):
             q_place = planner.solve_ik(X_WG, q_pre)
             if q_place is None:
                 return "no IK for the place"
@@ -437,7 +482,8 @@ class Trial:
         first feasible of the ranked ``place_poses`` and releases it; success when
         the cup rests on the rack (touching it, not the table, not the hand) after
         ``release_time``."""
-        outcome = self.grasp([grasp_pose], "cup_grasp", cup)
+        places = [np.asarray(X, float)[:3, 3] for X in list(place_poses)[:self.config.max_candidates]]
+        outcome = self.grasp([grasp_pose], "cup_grasp", cup, free_points=places)
         outcome.task = task
         if not outcome.success:
             outcome.reason = "no plan" if outcome.reason == "no plan" else "missed"
@@ -476,11 +522,9 @@ class Trial:
         return self.carry(RigidTransform(X), held, pre_distance=0.0)
 
     def recording_html(self) -> str | None:
-        """Self-contained Meshcat HTML of everything simulated so far (needs a meshcat)."""
-        if self.meshcat is None:
-            return None
-        self.station.visualizer.PublishRecording()
-        return self.meshcat.StaticHtml()
+        """Self-contained Meshcat HTML of the last station (None without a meshcat)."""
+        self.finish_station()
+        return self.recordings[-1] if self.recordings else None
 
 
 def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
@@ -493,11 +537,12 @@ def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
     scene = scene if isinstance(scene, TrialScene) else TrialScene.from_directory(scene)
     target = target or scene.target()
     trial = Trial(scene, config, meshcat)
-    if meshcat is not None:
-        trial.station.visualizer.StartRecording()
     if task in PLACE_TASKS:
         cup = scene.object(target)
         grasp_pose = place_grasp if place_grasp is not None else cup["task_poses"]["cup_grasp"][0]
         rack = next((o["name"] for o in scene.ground_truth["objects"] if o["category"] == "rack"), None)
-        return trial.place(grasps, grasp_pose, task, target, rack)
-    return trial.grasp(grasps, task, target)
+        outcome = trial.place(grasps, grasp_pose, task, target, rack)
+    else:
+        outcome = trial.grasp(grasps, task, target)
+    trial.finish_station()
+    return outcome

@@ -21,8 +21,6 @@ from pydrake.multibody.inverse_kinematics import (
     MinimumDistanceLowerBoundConstraint,
 )
 from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
-from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex
 from pydrake.planning import RobotDiagramBuilder, SceneGraphCollisionChecker
 from pydrake.solvers import Solve
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial
@@ -34,6 +32,7 @@ from f3rm_drake.systems.controllers import (
     HAND_BODIES,
     ObjectAdder,
     build_world_plant,
+    place_objects,
     exclude_hand_self_collisions,
 )
 
@@ -43,15 +42,17 @@ class PlanningConfig:
     """IK, path and timing settings."""
 
     #: Smallest robot-scene signed distance along free-space paths (m).
-    clearance: float = 0.01
+    clearance: float = 0.005
     #: Clearance at the grasp / place configuration and on the approach, with
     #: the hand's contact with the target object allowed.
     contact_clearance: float = 0.002
     pregrasp_distance: float = 0.10
+    #: Shorter pre-grasp distances tried when the full one is blocked.
+    pregrasp_fallbacks: tuple[float, ...] = (0.06,)
     lift_height: float = 0.15
     ik_position_tol: float = 0.003
     ik_angle_tol_deg: float = 3.0
-    ik_attempts: int = 4
+    ik_attempts: int = 3
     rrt_iterations: int = 1500
     rrt_step: float = 0.3
     edge_step: float = 0.03
@@ -60,29 +61,6 @@ class PlanningConfig:
     speed: float = 0.5
     approach_speed: float = 0.15
     seed: int = 0
-
-
-def free_bodies(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list:
-    """Bodies of ``instance`` that are no joint's child (they float at Finalize)."""
-    children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(instance)}
-    return [plant.get_body(b) for b in plant.GetBodyIndices(instance) if b not in children]
-
-
-def body_key(plant: MultibodyPlant, body) -> str:
-    """``model instance::body`` name, unique within a plant."""
-    return f"{plant.GetModelInstanceName(body.model_instance())}::{body.name()}"
-
-
-def weld_objects(plant: MultibodyPlant, objects: dict[str, ModelInstanceIndex],
-                 poses: dict[str, RigidTransform] | None = None) -> None:
-    """Welds each object's free bodies to the world at ``poses[body_key]`` (default:
-    the body's default free pose). Call before ``Finalize``."""
-    for instance in objects.values():
-        for body in free_bodies(plant, instance):
-            X_WB = (poses or {}).get(body_key(plant, body))
-            if X_WB is None:
-                X_WB = plant.GetDefaultFloatingBaseBodyPose(body)
-            plant.WeldFrames(plant.world_frame(), body.body_frame(), X_WB)
 
 
 def gripper_offset(X_WG: RigidTransform, distance: float, axis: int = 2) -> RigidTransform:
@@ -102,6 +80,7 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, lower: np.ndarray, upper: n
                 iterations: int) -> list[np.ndarray] | None:
     """Bidirectional RRT (RRT-Connect, Kuffner & LaValle 2000); returns waypoints or None."""
     trees = [([start], [-1]), ([goal], [-1])]
+    start_tree = trees[0]
 
     def extend(tree, target) -> int | None:
         nodes, parents = tree
@@ -133,7 +112,7 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, lower: np.ndarray, upper: n
                     break
                 if np.linalg.norm(b[0][j] - q_new) < 1e-9:
                     path = branch(a, new)[::-1] + branch(b, j)[1:]
-                    return path if a is trees[0] else path[::-1]
+                    return path if a is start_tree else path[::-1]
         trees.reverse()
     return None
 
@@ -160,7 +139,7 @@ class ScenePlanner:
         builder = RobotDiagramBuilder(time_step=0.0)
         plant = builder.plant()
         self.world, self.objects = build_world_plant(plant, builder.scene_graph(), add_objects)
-        weld_objects(plant, self.objects, object_poses)
+        place_objects(plant, self.objects, object_poses, weld=None)
         plant.Finalize()
         exclude_hand_self_collisions(plant, builder.scene_graph(), self.world.panda)
         self.diagram = builder.Build()
@@ -224,9 +203,12 @@ class ScenePlanner:
     # -- inverse kinematics ---------------------------------------------------
     def solve_ik(self, X_WG: RigidTransform, q_seed: np.ndarray) -> np.ndarray | None:
         """Arm configuration putting the gripper at ``X_WG`` with the current
-        clearance, nearest ``q_seed``; None when none was found."""
+        clearance, nearest ``q_seed``; None when none was found. The first try
+        has no collision constraint (fast; kept when it is free anyway), the
+        later ones add ``MinimumDistanceLowerBoundConstraint`` from perturbed seeds."""
         cfg = self.config
         hand = self.plant.GetFrameByName("panda_hand", self.world.panda)
+        seed = self.full(q_seed)
         for attempt in range(cfg.ik_attempts):
             ik = InverseKinematics(self.plant, self._plant_context)
             q = ik.q()
@@ -237,14 +219,14 @@ class ScenePlanner:
                                         RotationMatrix(), np.radians(cfg.ik_angle_tol_deg))
             prog = ik.get_mutable_prog()
             prog.AddBoundingBoxConstraint(FINGER_OPEN, FINGER_OPEN, q[ARM_DOFS:])
-            prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
-                self.checker, 0.0, self._checker_context, None, 0.02), q)
-            seed = self.full(q_seed)
+            if attempt:
+                prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
+                    self.checker, 0.0, self._checker_context, None, 0.02), q)
             prog.AddQuadraticErrorCost(np.eye(len(q)), seed, q)
             guess = seed.copy()
-            if attempt:
-                guess[:ARM_DOFS] = np.clip(seed[:ARM_DOFS] + self.rng.normal(0, 0.4 * attempt,
-                                           ARM_DOFS), self.lower, self.upper)
+            if attempt > 1:
+                guess[:ARM_DOFS] = np.clip(seed[:ARM_DOFS] + self.rng.normal(0, 0.3 * attempt, ARM_DOFS),
+                                           self.lower, self.upper)
             result = Solve(prog, guess)
             if result.is_success():
                 q_arm = result.GetSolution(q)[:ARM_DOFS]

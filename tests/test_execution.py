@@ -140,3 +140,20 @@ def test_planned_path_keeps_clearance():
     assert min(distances) >= config.clearance - 1e-3
     np.testing.assert_allclose(traj.value(traj.end_time()).ravel()[:7], q_goal, atol=1e-3)
     assert np.allclose(traj.EvalDerivative(traj.end_time(), 1), 0.0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def generated_mug(tmp_path_factory):
+    from f3rm_drake.scenes import generate_scene
+
+    return TrialScene.from_directory(generate_scene("mug_lip", seed=0, out_dir=tmp_path_factory.mktemp("s") / "mug"))
+
+
+def test_ground_truth_poses_on_a_generated_scene(generated_mug):
+    """The scene's own task poses: the lip pose succeeds, its handle poses are the wrong part for the lip."""
+    mug = generated_mug.object(generated_mug.target())
+    lip = execute_grasp(generated_mug, mug["task_poses"]["mug_lip"], "mug_lip", config=FAST)
+    assert lip.success, lip
+    assert "lip" in lip.touched_parts
+    handle = execute_grasp(generated_mug, mug["task_poses"]["mug_handle"], "mug_lip", config=FAST)
+    assert handle.reason == "wrong part", handle
