@@ -69,6 +69,23 @@ class CameraIntrinsics:
         return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
 
 
+def backproject_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, X_WC: np.ndarray,
+                      stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """World points of the valid depth pixels of one view (z-depth, metres).
+
+    Returns ``(points (M, 3) in W, pixels (M, 2) integer (u, v))``, every
+    ``stride``-th pixel; depth 0, nan or inf counts as no return.
+    """
+    d = np.asarray(depth_m, dtype=np.float64)[::stride, ::stride]
+    v, u = np.nonzero(np.isfinite(d) & (d > 0))
+    z = d[v, u]
+    u, v = u * stride, v * stride
+    p_C = np.stack([(u + 0.5 - intrinsics.cx) / intrinsics.fx * z,
+                    (v + 0.5 - intrinsics.cy) / intrinsics.fy * z, z], axis=1)
+    X_WC = np.asarray(X_WC, dtype=np.float64)
+    return p_C @ X_WC[:3, :3].T + X_WC[:3, 3], np.stack([u, v], axis=1)
+
+
 @dataclasses.dataclass
 class Frame:
     """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base."""
@@ -228,6 +245,12 @@ class ScanWriter:
         for sub in ("images", "depth", "labels"):
             (self._tmp / sub).mkdir()
         return self
+
+    @property
+    def staging_dir(self) -> Path:
+        """The temporary directory being filled (renamed to ``out`` on success)."""
+        assert self._tmp is not None, "use ScanWriter as a context manager"
+        return self._tmp
 
     def add_frame(self, rgb: np.ndarray, X_WC: np.ndarray, depth_m: np.ndarray | None = None,
                   labels: np.ndarray | None = None) -> None:
