@@ -203,7 +203,7 @@ def test_dino_stride4_patches_equal_explicit_unfold():
 def test_dino_checkpoint_file_loads_through_timm(tmp_path):
     random_vit = load_timm_vit("vit_small_patch8_224.dino", RANDOM)
     torch.save(random_vit.state_dict(), tmp_path / "dino.pth")
-    teacher = get_teacher("dino-vits8", checkpoint=tmp_path / "dino.pth")
+    teacher = get_teacher("dino-vits8", checkpoint=tmp_path / "dino.pth", dtype="fp32")
     assert teacher.weights.source == "file" and teacher.weights.identity != RANDOM.identity
     loaded = teacher.network.vit.state_dict()
     assert loaded.keys() == random_vit.state_dict().keys()

@@ -94,21 +94,19 @@ def get_teacher(name: str, device: str = "cpu", dtype=None, checkpoint=None, ran
     built once per process and reused. ``dtype``: autocast dtype, default fp16
     on CUDA, bf16 on CPUs with native bf16, else fp32.
     """
-    from f3rm_drake.teachers.teacher import ImageTeacher
+    from f3rm_drake.teachers.teacher import ImageTeacher, build_network, resolve_compute_dtype
     from f3rm_drake.teachers.weights import resolve_weights
 
     spec = get_spec(name)
+    if spec.kind == "field":
+        raise ValueError(f"teacher {name!r} is a field baseline: its features are computed by the field "
+                         "(`f3rm-drake train`), not by a 2D model")
     weights = resolve_weights(spec, checkpoint=checkpoint, random_init=random_init)
     if spec.family == "oracle":
         from f3rm_drake.teachers.oracle import SimOracleTeacher
         return SimOracleTeacher(spec, weights, device)
-    if spec.family in ("maskclip-vit", "maskclip-resnet"):
-        from f3rm_drake.teachers.clip import build_maskclip
-        network = build_maskclip(spec, weights, device)
-    else:
-        from f3rm_drake.teachers.dino import build_dino
-        network = build_dino(spec, weights, device)
-    return ImageTeacher(spec, weights, network, device, dtype)
+    dtype = resolve_compute_dtype(device, dtype)
+    return ImageTeacher(spec, weights, build_network(spec, weights, str(device), dtype), device, dtype)
 
 
 def get_text_encoder(name: str, device: str = "cpu", checkpoint=None, random_init: bool = False):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import copy
+import functools
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -47,6 +49,24 @@ def inference_context(device: str | torch.device, dtype: torch.dtype) -> Iterato
         else:
             with torch.autocast(device_type=dev, dtype=dtype):
                 yield
+
+
+@functools.lru_cache(maxsize=4)
+def build_network(spec: TeacherSpec, weights: Weights, device: str, dtype: torch.dtype) -> torch.nn.Module:
+    """The dense network of an image teacher, built once per process, with its
+    weights cast to ``dtype`` (autocast alone would re-cast every weight on
+    every forward, since inference weights do not require grad)."""
+    if spec.family in ("maskclip-vit", "maskclip-resnet"):
+        from f3rm_drake.teachers.clip import build_maskclip
+        network = build_maskclip(spec, weights, device)
+    elif spec.family == "dino":
+        from f3rm_drake.teachers.dino import build_dino
+        network = build_dino(spec, weights, device)
+    else:
+        raise ValueError(f"teacher {spec.name!r} ({spec.kind}) has no image network")
+    if dtype != torch.float32:
+        network = copy.deepcopy(network).to(dtype)
+    return network
 
 
 class Teacher(abc.ABC):
@@ -98,7 +118,7 @@ class ImageTeacher(Teacher):
         """(B, H, W, 3) uint8 RGB -> (B, Hf, Wf, D) float32 features on ``device``."""
         with inference_context(self.device, self.dtype):
             x = preprocess(images_to_tensor(images, self.device), self.spec.preprocessing)
-            out = self.network(x)
+            out = self.network(x.to(self.dtype))
         return out.float()
 
     def encode_frames(self, scan: ScanDataset, indices: Sequence[int]) -> torch.Tensor:

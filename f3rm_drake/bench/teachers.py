@@ -1,0 +1,83 @@
+"""Teacher throughput: images/s and peak memory at 1280x720, fp32 and bf16, random weights.
+
+``python -m f3rm_drake.bench teachers [--teachers clip-vit-b16,dino-vits8] [--dtypes fp32,bf16]
+[--images 4] [--batch-size 1] [--device cpu] [--threads N]``
+
+Each row times ``--images`` 1280x720 uint8 images after one warm-up batch,
+preprocessing included (resize, normalise, network, fp32 output); ``peak MiB``
+is the process RSS peak during the timed part (CPU) or the CUDA allocator's
+peak (GPU). Models are random-init (speed does not depend on the weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+from f3rm_drake.bench.common import PeakMemory, print_table
+
+DEFAULT_TEACHERS = ["clip-vit-b16", "clip-vit-l14-336", "dino-vits8", "clip-rn50", "clip-rn50x64"]
+TARGETS_BF16_CPU = {"clip-vit-b16": 5.0, "clip-vit-l14-336": 1.0, "dino-vits8": 2.0}
+
+
+def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: str,
+                  width: int = 1280, height: int = 720) -> dict:
+    """One row: throughput and peak memory of teacher ``name`` at ``dtype``."""
+    from f3rm_drake.teachers import get_teacher
+
+    t0 = time.perf_counter()
+    teacher = get_teacher(name, device=device, dtype=dtype, random_init=True)
+    build_s = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    batch = rng.integers(0, 255, (batch_size, height, width, 3), dtype=np.uint8)
+    out = teacher.encode(batch)  # warm-up (also checks the grid)
+    assert tuple(out.shape[1:3][::-1]) == teacher.grid_size(width, height)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    n_batches = max(1, images // batch_size)
+    with PeakMemory() as mem:
+        t0 = time.perf_counter()
+        for _ in range(n_batches):
+            out = teacher.encode(batch)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+    peak = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else mem.peak_mb
+    ips = n_batches * batch_size / dt
+    target = TARGETS_BF16_CPU.get(name) if (dtype == "bf16" and device == "cpu") else None
+    return {"teacher": name, "dtype": dtype, "grid": f"{out.shape[2]}x{out.shape[1]}",
+            "batch": batch_size, "images": n_batches * batch_size, "img/s": ips, "s/img": 1.0 / ips,
+            "peak MiB": peak, "build s": build_s,
+            "target img/s": target if target is not None else "-",
+            "ok": ("yes" if ips >= target else "NO") if target is not None else "-"}
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="python -m f3rm_drake.bench teachers", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--teachers", default=",".join(DEFAULT_TEACHERS))
+    p.add_argument("--dtypes", default="fp32,bf16", help="comma list of fp32, bf16, fp16")
+    p.add_argument("--images", type=int, default=4, help="timed images per row (fp32 rows use half)")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    load = os.getloadavg()
+    print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs", flush=True)
+    rows = []
+    for name in args.teachers.split(","):
+        for dtype in args.dtypes.split(","):
+            n = max(args.batch_size, args.images // 2 if dtype == "fp32" else args.images)
+            rows.append(bench_teacher(name, dtype, n, args.batch_size, args.device))
+            print_table(rows[-1:])
+    print_table(rows, title="\nteachers at 1280x720 (random weights)")
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+    return 0
