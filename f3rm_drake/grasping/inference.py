@@ -1,0 +1,401 @@
+"""6-DOF grasp/place inference in a feature field (paper Sec. 3.2-3.3, App. E-F).
+
+Pipeline, vectorised and chunked so memory stays bounded:
+
+1. voxel filter: a dense grid over the workspace (``voxel_size``); free space
+   (alpha < ``alpha_free``) removed; then the voxels most similar to the task
+   (``similarity_keep_fraction``) or, for language, those closer to the query
+   than to every negative (pairwise softmax probability >= 0.5) are kept;
+2. proposals: ``rotations_per_voxel`` uniformly random rotations per voxel,
+   scored once; the best ``max_poses`` go on;
+3. optimisation: Adam on (translation, axis-angle increment of the rotation)
+   minimising J_pose = -cos(z_T, Z_M) (or J_lang = C_q * J_pose), pruning to
+   ``keep_fraction`` per step after ``prune_after`` steps, never below ``min_poses``;
+4. collision: alpha at the voxelised Panda hand; a pose with at least
+   ``collision_max_points`` points of alpha >= ``collision_alpha`` is rejected.
+
+Only the ``FeatureField`` interface is used. Deterministic for a ``seed``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from f3rm_drake.fields.base import FeatureField
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.grasping.gripper import hand_collision_points
+from f3rm_drake.grasping.poses import pose_to_json, so3_exp, uniform_rotations
+from f3rm_drake.grasping.task import DEFAULT_VOXEL_SIZE, Task, alpha_from_density, field_device
+from f3rm_drake.io import atomic_write_json, read_json
+
+GRASPS_FORMAT = "f3rm-drake-grasps"
+GRASPS_VERSION = 1
+#: LERF's canonical negatives (paper Sec. 3.3).
+LERF_NEGATIVES = ("object", "things", "stuff", "texture")
+#: Object names sampled as extra negatives (paper App. F).
+NEGATIVE_OBJECT_NAMES = ("mug", "cup", "bowl", "screwdriver", "caterpillar", "marker", "tape", "spoon",
+                         "fork", "apple", "box", "bottle", "rack", "table", "toy", "brush")
+
+
+@dataclasses.dataclass
+class InferenceConfig:
+    """Parameters of :func:`infer_poses` / :func:`infer_language` (defaults: the paper's demo-driven values).
+
+    ``max_poses`` and ``min_poses`` size the optimisation to a 2-core CPU; on a
+    GPU the public code's 2048 minimum is affordable (``min_poses=2048``).
+    """
+
+    voxel_size: float = DEFAULT_VOXEL_SIZE
+    workspace: tuple = (tuple(WORKSPACE_MIN), tuple(WORKSPACE_MAX))
+    alpha_free: float = 0.1
+    similarity_keep_fraction: float = 0.2
+    rotations_per_voxel: int = 8
+    max_poses: int = 1024
+    steps: int = 50
+    lr: float = 5e-3
+    prune_after: int = 10
+    keep_fraction: float = 0.975
+    min_poses: int = 256
+    collision_alpha: float = 0.2
+    collision_max_points: int = 10
+    collision_include_fingers: bool = True
+    use_hand_meshes: bool = True
+    num_results: int = 100
+    chunk_points: int = 1 << 17
+    seed: int = 0
+    device: str | None = None
+    dtype: str = "float32"
+    negatives: tuple = LERF_NEGATIVES
+    num_sampled_negatives: int = 4
+    softmax_temperature: float = 0.1
+
+    @classmethod
+    def language(cls, **overrides) -> "InferenceConfig":
+        """The paper's language-guided defaults: 200 Adam steps at lr 2e-3."""
+        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 512, "min_poses": 128, **overrides})
+
+
+@dataclasses.dataclass
+class GraspResult:
+    """Ranked poses (best first) with costs; empty with a ``reason`` when nothing passed.
+
+    ``grasps``: list of {"X_WG": (4, 4) array, "cost": float}. ``voxels`` /
+    ``voxel_similarity``: the voxels after the free-space filter and their
+    similarity to the task or query (for heatmaps; not written to JSON).
+    """
+
+    mode: str
+    grasps: list[dict]
+    task: str | None = None
+    query: str | None = None
+    teacher: str | None = None
+    reason: str | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
+    counts: dict = dataclasses.field(default_factory=dict)
+    retrieval: dict = dataclasses.field(default_factory=dict)
+    config: dict = dataclasses.field(default_factory=dict)
+    voxels: np.ndarray | None = None
+    voxel_similarity: np.ndarray | None = None
+
+    @property
+    def retrieved_task(self) -> str | None:
+        return self.task if self.mode == "language" else None
+
+    def to_json(self) -> dict:
+        return {"format": GRASPS_FORMAT, "version": GRASPS_VERSION, "mode": self.mode, "task": self.task,
+                "retrieved_task": self.retrieved_task, "query": self.query, "teacher": self.teacher,
+                "reason": self.reason,
+                "grasps": [{"rank": i, **pose_to_json(g["X_WG"]), "cost": float(g["cost"])}
+                           for i, g in enumerate(self.grasps)],
+                "timings": self.timings, "counts": self.counts, "retrieval": self.retrieval,
+                "config": self.config}
+
+    def save(self, path: str | Path) -> None:
+        atomic_write_json(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "GraspResult":
+        d = read_json(path, "grasps file")
+        if not isinstance(d, dict) or d.get("format") != GRASPS_FORMAT or d.get("version") != GRASPS_VERSION:
+            raise ValueError(f"{path} is not a grasps file (format {GRASPS_FORMAT!r} version {GRASPS_VERSION})")
+        grasps = [{"X_WG": np.asarray(g["X_WG"]), "cost": g["cost"]} for g in d["grasps"]]
+        return cls(mode=d["mode"], grasps=grasps, task=d["task"], query=d["query"], teacher=d["teacher"],
+                   reason=d["reason"], timings=d["timings"], counts=d["counts"],
+                   retrieval=d.get("retrieval", {}), config=d.get("config", {}))
+
+
+CostFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+class _Pipeline:
+    """Shared state of one inference run: field, device/dtype, chunked field queries, timings."""
+
+    def __init__(self, field: FeatureField, config: InferenceConfig) -> None:
+        self.field, self.cfg = field, config
+        self.device = torch.device(config.device) if config.device else field_device(field)
+        self.dtype = getattr(torch, config.dtype)
+        self.timings: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t
+        self._t = now
+
+    def alpha_features(self, x: torch.Tensor) -> torch.Tensor:
+        """alpha-weighted features f_alpha(x), (N, D), differentiable."""
+        sigma, f = self.field.density_and_feature(x)
+        return alpha_from_density(sigma.to(self.dtype), self.cfg.voxel_size)[:, None] * f.to(self.dtype)
+
+    @torch.no_grad()
+    def occupied_voxels(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Workspace voxel centres with alpha >= alpha_free, and their f_alpha."""
+        lo, hi = (torch.as_tensor(b, dtype=self.dtype) for b in self.cfg.workspace)
+        b = self.field.bounds.detach().cpu().to(self.dtype)
+        lo, hi = torch.maximum(lo, b[0]), torch.minimum(hi, b[1])
+        h = self.cfg.voxel_size
+        axes = [torch.arange(float(lo[i]) + h / 2, float(hi[i]), h, dtype=self.dtype) for i in range(3)]
+        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        self.counts["voxels"] = len(grid)
+        kept = []
+        for i in range(0, len(grid), self.cfg.chunk_points):
+            x = grid[i:i + self.cfg.chunk_points].to(self.device)
+            a = alpha_from_density(self.field.density(x).to(self.dtype), h)
+            kept.append(x[a >= self.cfg.alpha_free])
+        voxels = torch.cat(kept) if kept else grid[:0].to(self.device)
+        self.counts["occupied_voxels"] = len(voxels)
+        feats = torch.cat([self.alpha_features(voxels[i:i + self.cfg.chunk_points])
+                           for i in range(0, len(voxels), self.cfg.chunk_points)]) if len(voxels) else \
+            torch.zeros(0, self.field.feature_dim, dtype=self.dtype, device=self.device)
+        return voxels, feats
+
+    def evaluate(self, t: torch.Tensor, R0: torch.Tensor, omega: torch.Tensor, query_points: torch.Tensor,
+                 cost_fn: CostFn, backward: bool) -> torch.Tensor:
+        """Costs of poses (t, R0 @ exp(omega)) in chunks; with ``backward`` accumulates their gradients."""
+        per_chunk = max(1, self.cfg.chunk_points // len(query_points))
+        costs = []
+        for i in range(0, len(t), per_chunk):
+            with torch.set_grad_enabled(backward):
+                R = R0[i:i + per_chunk] @ so3_exp(omega[i:i + per_chunk])
+                x = query_points @ R.transpose(1, 2) + t[i:i + per_chunk, None]
+                fa = self.alpha_features(x.reshape(-1, 3)).reshape(len(R), len(query_points), -1)
+                c = cost_fn(fa)
+                if backward:
+                    c.sum().backward()
+            costs.append(c.detach())
+        return torch.cat(costs)
+
+    def propose(self, voxels: torch.Tensor, query_points: torch.Tensor, cost_fn: CostFn):
+        """N_r random rotations per voxel, scored; the best ``max_poses`` as (t, R0, cost)."""
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        n_r = self.cfg.rotations_per_voxel
+        R0 = uniform_rotations(len(voxels) * n_r, gen).to(self.device, self.dtype)
+        t = voxels.repeat_interleave(n_r, dim=0)
+        cost = self.evaluate(t, R0, torch.zeros_like(t), query_points, cost_fn, backward=False)
+        self.counts["proposals"] = len(t)
+        keep = torch.argsort(cost, stable=True)[: self.cfg.max_poses]
+        return t[keep], R0[keep], cost[keep]
+
+    def optimise(self, t: torch.Tensor, R0: torch.Tensor, query_points: torch.Tensor, cost_fn: CostFn):
+        """Adam on (t, omega) with pruning; returns the final (t, R, cost) sorted by cost."""
+        cfg = self.cfg
+        t = t.clone().requires_grad_(True)
+        omega = torch.zeros_like(t, requires_grad=True)
+        m = [torch.zeros_like(t), torch.zeros_like(t)]
+        v = [torch.zeros_like(t), torch.zeros_like(t)]
+        b1, b2, eps = 0.9, 0.999, 1e-8
+        for step in range(1, cfg.steps + 1):
+            t.grad = omega.grad = None
+            cost = self.evaluate(t, R0, omega, query_points, cost_fn, backward=True)
+            with torch.no_grad():
+                for p, mi, vi in zip((t, omega), m, v):  # Adam (Kingma & Ba), per-pose state kept on pruning
+                    mi.mul_(b1).add_(p.grad, alpha=1 - b1)
+                    vi.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+                    p -= cfg.lr * (mi / (1 - b1 ** step)) / ((vi / (1 - b2 ** step)).sqrt() + eps)
+            n = len(t)
+            if step > cfg.prune_after and cfg.keep_fraction < 1 and n > cfg.min_poses:
+                keep = torch.argsort(cost, stable=True)[: max(int(cfg.keep_fraction * n), cfg.min_poses)]
+                t = t.detach()[keep].requires_grad_(True)
+                omega = omega.detach()[keep].requires_grad_(True)
+                R0 = R0[keep]
+                m, v = [x[keep] for x in m], [x[keep] for x in v]
+        self.counts["optimised_poses"] = len(t)
+        with torch.no_grad():
+            cost = self.evaluate(t, R0, omega, query_points, cost_fn, backward=False)
+            R = R0 @ so3_exp(omega)
+        order = torch.argsort(cost, stable=True)
+        return t.detach()[order], R[order], cost[order]
+
+    @torch.no_grad()
+    def collision_free(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """Indices (in order) of the first ``num_results`` poses whose hand is free of dense geometry."""
+        cfg = self.cfg
+        hand = torch.as_tensor(hand_collision_points(cfg.voxel_size, cfg.collision_include_fingers,
+                                                     use_meshes=cfg.use_hand_meshes), device=self.device,
+                               dtype=self.dtype)
+        per_chunk = max(1, cfg.chunk_points // len(hand))
+        free: list[torch.Tensor] = []
+        checked = 0
+        for i in range(0, len(t), per_chunk):
+            x = hand @ R[i:i + per_chunk].transpose(1, 2) + t[i:i + per_chunk, None]
+            a = alpha_from_density(self.field.density(x.reshape(-1, 3)).to(self.dtype), cfg.voxel_size)
+            hits = (a.reshape(len(x), -1) >= cfg.collision_alpha).sum(1)
+            free.append(i + torch.nonzero(hits < cfg.collision_max_points)[:, 0])
+            checked = i + len(x)
+            if sum(len(f) for f in free) >= cfg.num_results:
+                break
+        self.counts["collision_checked"] = checked
+        idx = torch.cat(free)[: cfg.num_results] if free else torch.zeros(0, dtype=torch.long)
+        self.counts["collision_free"] = len(idx)
+        return idx
+
+
+def _pose_cost(Z: torch.Tensor) -> CostFn:
+    """J_pose(fa) = -cos(z_T, Z_M) with z_T the flattened (N_q, D) alpha-weighted features."""
+    Z_norm = Z.norm()
+
+    def cost(fa: torch.Tensor) -> torch.Tensor:
+        dot = (fa * Z).sum((1, 2))
+        return -dot / (fa.flatten(1).norm(dim=1) * Z_norm + 1e-8)
+    return cost
+
+
+def _check_inputs(field: FeatureField, tasks: Sequence[Task], config: InferenceConfig) -> None:
+    if not tasks:
+        raise ValueError("no tasks given; make one with `f3rm-drake task`")
+    for task in tasks:
+        task.check_field(field)
+        if not np.all(np.isfinite(task.demo_features)) or not np.all(np.isfinite(task.demo_density)):
+            raise ValueError(f"task {task.name!r} contains NaN or infinite demo features")
+    lo, hi = np.asarray(config.workspace[0]), np.asarray(config.workspace[1])
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
+        raise ValueError(f"workspace must be (min xyz, max xyz) with min < max, got {config.workspace}")
+
+
+def _finish(pipe: _Pipeline, result: GraspResult, t, R, cost) -> GraspResult:
+    idx = pipe.collision_free(t, R)
+    pipe.lap("collision")
+    X = torch.eye(4, dtype=torch.float64).repeat(len(idx), 1, 1)
+    X[:, :3, :3], X[:, :3, 3] = R[idx].double().cpu(), t[idx].double().cpu()
+    result.grasps = [{"X_WG": X[i].numpy(), "cost": float(cost[j])} for i, j in enumerate(idx.tolist())]
+    if not result.grasps:
+        result.reason = (f"all {pipe.counts.get('collision_checked', 0)} optimised poses collide with the scene "
+                         f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha})")
+    return _close(pipe, result)
+
+
+def _close(pipe: _Pipeline, result: GraspResult) -> GraspResult:
+    pipe.timings["total"] = sum(v for k, v in pipe.timings.items() if k != "total")
+    result.timings, result.counts = dict(pipe.timings), dict(pipe.counts)
+    result.config = {k: v for k, v in dataclasses.asdict(pipe.cfg).items()}
+    return result
+
+
+def infer_poses(field: FeatureField, task: Task, config: InferenceConfig | None = None) -> GraspResult:
+    """Ranked gripper poses X_WG in ``field`` that best match the demos of ``task``."""
+    cfg = config or InferenceConfig()
+    _check_inputs(field, [task], cfg)
+    pipe = _Pipeline(field, cfg)
+    result = GraspResult(mode="demo", grasps=[], task=task.name, teacher=task.teacher)
+    Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
+    qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
+    voxels, feats = pipe.occupied_voxels()
+    if len(voxels) == 0:
+        result.reason = f"no occupied voxel (alpha >= {cfg.alpha_free}) in the workspace"
+        return _close(pipe, result)
+    sim = torch.nn.functional.cosine_similarity(feats, Z.mean(0, keepdim=True), dim=1)
+    result.voxels, result.voxel_similarity = voxels.cpu().numpy(), sim.float().cpu().numpy()
+    k = max(1, int(round(cfg.similarity_keep_fraction * len(voxels))))
+    voxels = voxels[torch.argsort(sim, descending=True, stable=True)[:k]]
+    pipe.counts["similar_voxels"] = len(voxels)
+    pipe.lap("voxel_filter")
+    cost_fn = _pose_cost(Z)
+    t, R0, _ = pipe.propose(voxels, qp, cost_fn)
+    pipe.lap("proposals")
+    t, R, cost = pipe.optimise(t, R0, qp, cost_fn)
+    pipe.lap("optimisation")
+    return _finish(pipe, result, t, R, cost)
+
+
+def sample_negatives(query: str, config: InferenceConfig) -> list[str]:
+    """LERF's negatives plus sampled object names that share no word with ``query``."""
+    words = set(query.lower().split())
+    names = [n for n in NEGATIVE_OBJECT_NAMES if not words & set(n.split())]
+    rng = np.random.default_rng(config.seed)
+    picked = rng.choice(len(names), size=min(config.num_sampled_negatives, len(names)), replace=False)
+    return list(config.negatives) + [names[i] for i in sorted(picked)]
+
+
+def retrieve_task(tasks: Sequence[Task], q: torch.Tensor, delta: float) -> tuple[Task, dict[str, float]]:
+    """The task whose query-point-averaged demo features have the highest cosine with ``q``."""
+    F = torch.as_tensor(np.stack([t.retrieval_feature(delta) for t in tasks]), dtype=q.dtype, device=q.device)
+    sims = torch.nn.functional.cosine_similarity(F, q[None], dim=1)
+    scores = {t.name: float(s) for t, s in zip(tasks, sims)}
+    return tasks[int(torch.argmax(sims))], scores
+
+
+def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
+                   text_encoder: Callable[[list[str]], torch.Tensor],
+                   config: InferenceConfig | None = None) -> GraspResult:
+    """Ranked poses for a free-text ``query``: retrieve a task, filter voxels by language, optimise J_lang.
+
+    ``text_encoder`` maps a list of strings to L2-normalised (n, D) embeddings
+    in the field's feature space (``f3rm_drake.teachers.get_text_encoder``).
+    """
+    if not isinstance(query, str) or not query.strip():
+        raise ValueError(f"the language query is empty ({query!r}); name the object, e.g. 'the blue mug'")
+    cfg = config or InferenceConfig.language()
+    _check_inputs(field, list(tasks), cfg)
+    pipe = _Pipeline(field, cfg)
+    query = query.strip()
+    negatives = sample_negatives(query, cfg)
+    with torch.no_grad():
+        emb = text_encoder([query] + negatives).to(pipe.device, pipe.dtype)
+    if emb.shape != (1 + len(negatives), field.feature_dim):
+        raise ValueError(f"the text encoder returned shape {tuple(emb.shape)}, expected "
+                         f"({1 + len(negatives)}, {field.feature_dim}) for teacher {field.teacher!r}")
+    emb = emb / emb.norm(dim=1, keepdim=True)
+    q = emb[0]
+    task, scores = retrieve_task(list(tasks), q, cfg.voxel_size)
+    pipe.lap("retrieval")
+    result = GraspResult(mode="language", grasps=[], task=task.name, query=query, teacher=task.teacher,
+                         retrieval=scores)
+    voxels, feats = pipe.occupied_voxels()
+    if len(voxels) == 0:
+        result.reason = f"no occupied voxel (alpha >= {cfg.alpha_free}) in the workspace"
+        return _close(pipe, result)
+    sims = torch.nn.functional.normalize(feats, dim=1) @ emb.T  # (N, 1 + n_neg)
+    result.voxels, result.voxel_similarity = voxels.cpu().numpy(), sims[:, 0].float().cpu().numpy()
+    # Pairwise softmax of (q, q-) per negative: keep voxels whose probability of q is >= 0.5 for all.
+    p_pos = torch.sigmoid((sims[:, :1] - sims[:, 1:]) / cfg.softmax_temperature).min(dim=1).values
+    mask = p_pos >= 0.5
+    voxels, s_q = voxels[mask], sims[mask, 0]
+    pipe.counts["language_voxels"] = len(voxels)
+    pipe.lap("voxel_filter")
+    if len(voxels) == 0:
+        result.reason = (f"no occupied voxel is closer to {query!r} than to the negatives {negatives}; "
+                         f"try another query")
+        return _close(pipe, result)
+    Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
+    qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
+    pose_cost = _pose_cost(Z)
+    s_min, s_range = s_q.min(), (s_q.max() - s_q.min()).clamp_min(1e-6)
+
+    def lang_cost(fa: torch.Tensor) -> torch.Tensor:
+        # C_q: cosine of q with the mean alpha-weighted query-point feature, min-max normalised over the
+        # kept voxels, as a multiplier 1 + [0, 1] (clamped >= 0 so the sign of J_pose is kept).
+        c_q = torch.nn.functional.cosine_similarity(fa.mean(1), q[None], dim=1)
+        return (1 + (c_q - s_min) / s_range).clamp_min(0) * pose_cost(fa)
+
+    t, R0, _ = pipe.propose(voxels, qp, lang_cost)
+    pipe.lap("proposals")
+    t, R, cost = pipe.optimise(t, R0, qp, lang_cost)
+    pipe.lap("optimisation")
+    return _finish(pipe, result, t, R, cost)

@@ -1,0 +1,178 @@
+"""Synthetic feature fields with a known answer, for tests and benchmarks (no Drake).
+
+``BlobField``: objects made of Gaussian density blobs, each carrying a
+feature vector (the part's "semantics") and a colour; the feature at a point
+is the density-weighted mix of the blobs' features. ``DenseGridField``: any
+field resampled on a dense voxel grid and read back by trilinear
+interpolation, which costs what a fusion field costs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from f3rm_drake.fields.base import FeatureField
+
+
+class _QueryOnlyField(FeatureField):
+    """A field that answers point queries; it neither renders nor saves."""
+
+    def render(self, X_WC, intrinsics, outputs=("rgb", "depth", "feature")):
+        raise NotImplementedError(f"{type(self).__name__} is a synthetic query-only field; it cannot render")
+
+    def save(self, scene_dir):
+        raise NotImplementedError(f"{type(self).__name__} is a synthetic query-only field; it cannot be saved")
+
+
+class BlobField(_QueryOnlyField):
+    """Sum of isotropic Gaussian blobs: centres (K, 3), radii (K,), peak density, features (K, D), colours (K, 3)."""
+
+    def __init__(self, centres, radii, features, colors=None, peak_density: float = 400.0,
+                 teacher: str = "synthetic", bounds=None) -> None:
+        super().__init__()
+        self.register_buffer("centres", torch.as_tensor(np.asarray(centres), dtype=torch.float32))
+        k = len(self.centres)
+        self.register_buffer("radii", torch.as_tensor(np.broadcast_to(radii, (k,)).copy(), dtype=torch.float32))
+        self.register_buffer("features", torch.as_tensor(np.asarray(features), dtype=torch.float32))
+        colors = np.full((k, 3), 0.5) if colors is None else colors
+        self.register_buffer("colors", torch.as_tensor(np.asarray(colors), dtype=torch.float32))
+        if bounds is None:
+            lo = self.centres.min(0).values - 3 * self.radii.max()
+            hi = self.centres.max(0).values + 3 * self.radii.max()
+            bounds = torch.stack([lo, hi])
+        self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
+        self.peak_density = peak_density
+        self.teacher = teacher
+        self.feature_dim = self.features.shape[1]
+
+    def _weights(self, x: torch.Tensor) -> torch.Tensor:
+        d2 = torch.cdist(x.to(self.centres.dtype), self.centres).square()
+        return torch.exp(-0.5 * d2 / self.radii.square())
+
+    def density(self, x):
+        return self.peak_density * self._weights(x).sum(-1)
+
+    def _mix(self, x, values):
+        w = self._weights(x)
+        return (w @ values) / (w.sum(-1, keepdim=True) + 1e-6)
+
+    def color(self, x):
+        return self._mix(x, self.colors)
+
+    def feature(self, x):
+        return self._mix(x, self.features)
+
+    def density_and_feature(self, x):
+        w = self._weights(x)
+        return self.peak_density * w.sum(-1), (w @ self.features) / (w.sum(-1, keepdim=True) + 1e-6)
+
+
+class DenseGridField(_QueryOnlyField):
+    """Density, colour and features on the nodes of an (X, Y, Z) grid over ``bounds``, trilinearly interpolated.
+
+    Values are stored channels-last, one row per node, so a query gathers 8
+    contiguous rows (``torch.nn.functional.grid_sample`` is very slow on CPU
+    for wide features). Features are kept in ``storage_dtype``.
+    """
+
+    def __init__(self, density: torch.Tensor, color: torch.Tensor, features: torch.Tensor, bounds,
+                 teacher: str = "synthetic", storage_dtype: torch.dtype = torch.float16) -> None:
+        super().__init__()
+        shape = density.shape
+        self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32))
+        self.register_buffer("shape", torch.tensor(shape))
+        self.register_buffer("table", torch.cat([density.reshape(-1, 1), color.reshape(-1, 3)], 1).float())
+        self.register_buffer("feature_table", features.reshape(-1, features.shape[-1]).to(storage_dtype))
+        self.teacher = teacher
+        self.feature_dim = features.shape[-1]
+
+    @classmethod
+    def from_field(cls, field: FeatureField, bounds, resolution: float, chunk: int = 65536,
+                   storage_dtype: torch.dtype = torch.float16) -> "DenseGridField":
+        """Samples ``field`` at the nodes of a grid of spacing about ``resolution`` over ``bounds``."""
+        bounds = torch.as_tensor(bounds, dtype=torch.float32)
+        axes = [torch.linspace(float(bounds[0, i]), float(bounds[1, i]),
+                               int(round(float(bounds[1, i] - bounds[0, i]) / resolution)) + 1) for i in range(3)]
+        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        sig, col, feat = [], [], []
+        with torch.no_grad():
+            for i in range(0, len(pts), chunk):
+                p = pts[i:i + chunk].to(field.bounds.device)
+                s, f = field.density_and_feature(p)
+                sig.append(s.cpu())
+                col.append(field.color(p).cpu())
+                feat.append(f.to(storage_dtype).cpu())
+        shape = tuple(len(a) for a in axes)
+        return cls(torch.cat(sig).reshape(shape), torch.cat(col).reshape(*shape, 3),
+                   torch.cat(feat).reshape(*shape, -1), bounds, field.teacher, storage_dtype)
+
+    def _corners(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, 8) row indices and trilinear weights (0 outside the bounds); weights carry the gradient."""
+        n = self.shape.to(x.device)
+        u = (x - self.bounds[0]) / (self.bounds[1] - self.bounds[0]) * (n - 1)
+        inside = ((u >= 0) & (u <= n - 1)).all(-1, keepdim=True)
+        u = torch.minimum(u.clamp_min(0), (n - 1).to(u.dtype))
+        i0 = torch.minimum(u.detach().floor().long(), n - 2)
+        w1 = u - i0
+        idx, wts = [], []
+        for c in range(8):
+            bits = torch.tensor([(c >> 2) & 1, (c >> 1) & 1, c & 1], device=x.device)
+            i = i0 + bits
+            idx.append((i[:, 0] * n[1] + i[:, 1]) * n[2] + i[:, 2])
+            wts.append(torch.where(bits.bool(), w1, 1 - w1).prod(-1))
+        return torch.stack(idx, 1), torch.stack(wts, 1) * inside
+
+    def _interp(self, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        out = 0
+        for c in range(idx.shape[1]):  # one corner at a time keeps the peak at a few (N, C) tensors
+            out = out + w[:, c:c + 1] * table[idx[:, c]].to(w.dtype)
+        return out
+
+    def density(self, x):
+        idx, w = self._corners(x)
+        return self._interp(self.table[:, :1], idx, w)[:, 0]
+
+    def color(self, x):
+        idx, w = self._corners(x)
+        return self._interp(self.table[:, 1:], idx, w)
+
+    def feature(self, x):
+        idx, w = self._corners(x)
+        return self._interp(self.feature_table, idx, w)
+
+    def density_and_feature(self, x):
+        idx, w = self._corners(x)
+        return self._interp(self.table[:, :1], idx, w)[:, 0], self._interp(self.feature_table, idx, w)
+
+
+def random_unit_features(n: int, dim: int, seed: int) -> np.ndarray:
+    """(n, dim) random unit vectors (synthetic "semantics" of object parts)."""
+    v = np.random.default_rng(seed).normal(size=(n, dim))
+    return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
+
+
+def mug_blobs(X_WO: np.ndarray, body_feature: np.ndarray, handle_feature: np.ndarray,
+              radius: float = 0.035, height: float = 0.08, blob: float = 0.008) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres, radii, features) of a mug: a ring wall of blobs and a handle on +x, posed by X_WO.
+
+    The handle grasp of this mug is :func:`mug_handle_grasp` (X_OG).
+    """
+    centres, feats = [], []
+    for z in np.arange(blob, height, 1.5 * blob):
+        for a in np.linspace(0, 2 * np.pi, int(2 * np.pi * radius / (1.5 * blob)), endpoint=False):
+            centres.append([radius * np.cos(a), radius * np.sin(a), z])
+            feats.append(body_feature)
+    for a in np.linspace(-np.pi / 2, np.pi / 2, 7):  # handle arc in the x-z plane
+        centres.append([radius + 0.02 + 0.02 * np.cos(a), 0.0, height / 2 + 0.025 * np.sin(a)])
+        feats.append(handle_feature)
+    centres = np.asarray(centres) @ X_WO[:3, :3].T + X_WO[:3, 3]
+    return centres, np.full(len(centres), blob), np.asarray(feats)
+
+
+def mug_handle_grasp() -> np.ndarray:
+    """X_OG of a grasp on :func:`mug_blobs`' handle: approach along -x, fingers across the handle (y)."""
+    X = np.eye(4)
+    X[:3, :3] = np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]])  # G z = -O x, G y = O y
+    X[:3, 3] = [0.035 + 0.04, 0.0, 0.04]
+    return X
