@@ -1,0 +1,135 @@
+"""Input encodings for field MLPs (pure PyTorch, differentiable w.r.t. the points).
+
+- :class:`HashEncoding`: the Instant-NGP multi-resolution hash encoding
+  (trilinear interpolation of per-level feature tables; a level whose grid fits
+  its table is indexed densely, larger levels through the spatial hash).
+- :class:`FrequencyEncoding`: NeRF positional encoding sin/cos(2^k pi x).
+
+Both take points normalised to the unit cube [0, 1]^3, shape (N, 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+#: Instant-NGP's spatial-hash primes (the first is 1 for memory coherence).
+_PRIMES = (1, 2654435761, 805459861)
+
+
+@dataclasses.dataclass
+class HashEncodingConfig:
+    """Multi-resolution hash grid. Defaults: the F3RM feature grid."""
+
+    num_levels: int = 12
+    features_per_level: int = 8
+    log2_table_size: int = 19
+    min_resolution: int = 16
+    max_resolution: int = 128
+    init_scale: float = 1e-4
+
+
+class _GatherRows(torch.autograd.Function):
+    """``table[idx]`` whose backward is one ``index_add_`` (much faster on CPU)."""
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(idx)
+        ctx.table_shape = table.shape
+        return table.index_select(0, idx)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (idx,) = ctx.saved_tensors
+        out = torch.zeros(ctx.table_shape, dtype=grad.dtype, device=grad.device)
+        return out.index_add_(0, idx, grad), None
+
+
+class HashEncoding(torch.nn.Module):
+    """(N, 3) points in [0, 1]^3 -> (N, num_levels * features_per_level)."""
+
+    def __init__(self, config: HashEncodingConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or HashEncodingConfig()
+        if cfg.num_levels < 1 or cfg.min_resolution < 1 or cfg.max_resolution < cfg.min_resolution:
+            raise ValueError(f"invalid hash encoding config {cfg}")
+        growth = math.exp(math.log(cfg.max_resolution / cfg.min_resolution) / max(cfg.num_levels - 1, 1))
+        table = 2 ** cfg.log2_table_size
+        resolutions, sizes, dense = [], [], []
+        for level in range(cfg.num_levels):
+            res = int(math.floor(cfg.min_resolution * growth**level + 1e-6))
+            verts = (res + 1) ** 3
+            resolutions.append(res)
+            dense.append(verts <= table)
+            sizes.append(min(verts, table))
+        offsets = [0]
+        for s in sizes:
+            offsets.append(offsets[-1] + s)
+        self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.float32), persistent=False)
+        self.register_buffer("_offsets", torch.tensor(offsets[:-1], dtype=torch.int64), persistent=False)
+        self._dense_levels = [i for i, d in enumerate(dense) if d]
+        self._hashed_levels = [i for i, d in enumerate(dense) if not d]
+        self._table_size = table
+        # Dense levels: a vertex's index is base + cx + s cy + s^2 cz, s = res + 1.
+        strides = torch.tensor([[1, r + 1, (r + 1) ** 2] for r in resolutions], dtype=torch.int64)
+        corners = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+        self.register_buffer("_strides", strides, persistent=False)
+        self.register_buffer("_corner_offsets", strides @ corners.T, persistent=False)  # (L, 8)
+        self.register_buffer("_primes", torch.tensor(_PRIMES, dtype=torch.int64), persistent=False)
+        self.table = torch.nn.Parameter(
+            (torch.rand(offsets[-1], cfg.features_per_level) * 2 - 1) * cfg.init_scale)
+
+    @property
+    def output_dim(self) -> int:
+        return self.config.num_levels * self.config.features_per_level
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, cfg = x.shape[0], self.config
+        res = self.resolutions[None, :, None]
+        pos = x.clamp(0.0, 1.0).unsqueeze(1) * res  # (N, L, 3)
+        base = pos.detach().floor().clamp(max=res - 1)
+        frac = pos - base  # gradients reach x through the trilinear weights
+        w1 = torch.stack([1 - frac, frac], dim=-1)  # (N, L, 3, 2)
+        w = (w1[:, :, 0, None, None, :] * w1[:, :, 1, None, :, None] * w1[:, :, 2, :, None, None])
+        w = w.reshape(n, cfg.num_levels, 8)  # corner c = cx + 2 cy + 4 cz
+        b = base.long()
+        idx = torch.empty(n, cfg.num_levels, 8, dtype=torch.int64, device=x.device)
+        if self._dense_levels:
+            d = self._dense_levels
+            flat = (b[:, d] * self._strides[d]).sum(-1)  # (N, Ld)
+            idx[:, d] = flat[..., None] + self._corner_offsets[d]
+        if self._hashed_levels:
+            h = self._hashed_levels
+            v = b[:, h, :, None] + torch.arange(2, device=x.device)  # (N, Lh, 3, 2)
+            v = v * self._primes[:, None]
+            hashed = v[:, :, 0, None, None, :] ^ v[:, :, 1, None, :, None] ^ v[:, :, 2, :, None, None]
+            idx[:, h] = (hashed & (self._table_size - 1)).reshape(n, len(h), 8)
+        idx = idx + self._offsets[:, None]
+        feats = _GatherRows.apply(self.table, idx.reshape(-1)).reshape(n * cfg.num_levels, 8, cfg.features_per_level)
+        out = torch.bmm(w.reshape(n * cfg.num_levels, 1, 8).to(feats.dtype), feats)
+        return out.reshape(n, self.output_dim)
+
+
+class FrequencyEncoding(torch.nn.Module):
+    """x -> [x, sin(2^k pi x), cos(2^k pi x) for k < num_frequencies]."""
+
+    def __init__(self, num_frequencies: int = 6, include_input: bool = True, in_dim: int = 3) -> None:
+        super().__init__()
+        self.num_frequencies = num_frequencies
+        self.include_input = include_input
+        self.in_dim = in_dim
+        self.register_buffer("_freqs", math.pi * 2.0 ** torch.arange(num_frequencies, dtype=torch.float32),
+                             persistent=False)
+
+    @property
+    def output_dim(self) -> int:
+        return self.in_dim * (2 * self.num_frequencies + int(self.include_input))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scaled = (x.unsqueeze(-1) * self._freqs).flatten(-2)
+        parts = [torch.sin(scaled), torch.cos(scaled)]
+        if self.include_input:
+            parts.insert(0, x)
+        return torch.cat(parts, dim=-1)

@@ -1,0 +1,110 @@
+"""Scene directories: a trained field on disk (format "f3rm-drake-field", version 1).
+
+Layout::
+
+    config.json    format, version, kind (fusion | nerf), teacher, feature_dim,
+                   bounds, world_frame, scan (path of the scan it was trained on),
+                   field (constructor arguments), weights {file, bytes, sha256}
+    weights.pt     torch state dict, floating-point tensors in fp16
+    metrics.json   held-out quality (see ``fields.training``), when trained
+
+The directory is written through ``atomic_directory``: it appears only complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
+
+FORMAT = "f3rm-drake-field"
+VERSION = 1
+CONFIG = "config.json"
+WEIGHTS = "weights.pt"
+METRICS = "metrics.json"
+#: Name of the world frame W (see ``f3rm_drake.frames``).
+WORLD_FRAME = "panda_link0"
+
+
+def _field_classes() -> dict[str, type[BoundedField]]:
+    from f3rm_drake.fields.fusion import FusionField
+
+    return {FusionField.kind: FusionField}
+
+
+def save_field(field: BoundedField, scene_dir: str | os.PathLike, metrics: dict | None = None) -> Path:
+    """Writes ``field`` (and ``metrics``) to ``scene_dir``, replacing it atomically."""
+    buf = io.BytesIO()
+    torch.save(field.stored_state(), buf)
+    data = buf.getvalue()
+    config = {
+        "format": FORMAT, "version": VERSION, "kind": field.kind,
+        "teacher": field.teacher, "feature_dim": field.feature_dim,
+        "bounds": field.bounds.cpu().tolist(), "world_frame": WORLD_FRAME,
+        "scan": str(Path(field.scan_path).resolve()) if field.scan_path else None,
+        "field": field.config_dict(),
+        "weights": {"file": WEIGHTS, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()},
+    }
+    scene_dir = Path(scene_dir)
+    with atomic_directory(scene_dir, overwrite=True) as tmp:
+        with open(tmp / WEIGHTS, "wb") as f:
+            f.write(data)
+        if metrics is not None:
+            atomic_write_json(tmp / METRICS, metrics)
+        atomic_write_json(tmp / CONFIG, config)
+    return scene_dir
+
+
+def read_scene_config(scene_dir: str | os.PathLike) -> dict[str, Any]:
+    """``config.json`` of a scene directory, checked for format and version."""
+    scene_dir = Path(scene_dir)
+    if not scene_dir.is_dir():
+        raise FileNotFoundError(f"scene directory not found: {scene_dir} (train one with `f3rm-drake train`)")
+    cfg = read_json(scene_dir / CONFIG, "scene config")
+    if not isinstance(cfg, dict) or cfg.get("format") != FORMAT:
+        raise ValueError(f"{scene_dir / CONFIG} is not an {FORMAT!r} scene config "
+                         f"(format {cfg.get('format') if isinstance(cfg, dict) else None!r})")
+    if cfg.get("version") != VERSION:
+        raise ValueError(f"{scene_dir}: scene format version {cfg.get('version')} is not supported "
+                         f"(this code reads version {VERSION}); retrain the field")
+    return cfg
+
+
+def load_field(scene_dir: str | os.PathLike, device: str | torch.device = "cpu") -> BoundedField:
+    """Loads a trained field from a scene directory onto ``device`` (fp32 in memory)."""
+    scene_dir = Path(scene_dir)
+    cfg = read_scene_config(scene_dir)
+    classes = _field_classes()
+    if cfg.get("kind") not in classes:
+        raise ValueError(f"{scene_dir}: unknown field kind {cfg.get('kind')!r}; expected one of {sorted(classes)}")
+    wpath = scene_dir / cfg["weights"]["file"]
+    if not wpath.is_file():
+        raise FileNotFoundError(f"{scene_dir}: weights file {wpath.name} is missing")
+    data = wpath.read_bytes()
+    if len(data) != cfg["weights"]["bytes"] or hashlib.sha256(data).hexdigest() != cfg["weights"]["sha256"]:
+        raise ValueError(f"{wpath} does not match {CONFIG} (size {len(data)} bytes, expected "
+                         f"{cfg['weights']['bytes']}): the scene directory is truncated or mixed up; retrain it")
+    field = classes[cfg["kind"]].from_config(cfg["field"])
+    if field.teacher != cfg["teacher"] or field.feature_dim != cfg["feature_dim"]:
+        raise ValueError(f"{scene_dir}: field arguments disagree with teacher {cfg['teacher']!r} / "
+                         f"feature_dim {cfg['feature_dim']}")
+    state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    try:
+        field.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except RuntimeError as e:
+        raise ValueError(f"{wpath} does not fit the field described in {CONFIG}: {e}") from e
+    field.scan_path = cfg.get("scan")
+    return field.to(device).eval()
+
+
+def load_metrics(scene_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """The scene's ``metrics.json`` or None."""
+    path = Path(scene_dir) / METRICS
+    return read_json(path, "scene metrics") if path.is_file() else None

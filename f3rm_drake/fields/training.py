@@ -1,0 +1,225 @@
+"""``train_field``: scan (+ teacher features) -> trained field, held-out metrics, scene directory."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
+from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
+from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
+from f3rm_drake.fields.rendering import image_pixels
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.teachers.base import FeatureMaps
+
+FIELD_KINDS = ("fusion", "nerf")
+#: Every HOLDOUT_EVERY-th frame (0, 10, 20, ...) is held out for the metrics.
+HOLDOUT_EVERY = 10
+#: The field's box extends this far below the workspace so it holds the table top (z = 0).
+BELOW_WORKSPACE = 0.03
+
+
+def split_frames(n: int, holdout_every: int = HOLDOUT_EVERY) -> tuple[list[int], list[int]]:
+    """(train, held-out) frame indices; with fewer than 2 frames nothing is held out."""
+    held = [i for i in range(n) if i % holdout_every == 0] if n >= 2 else []
+    return [i for i in range(n) if i not in held], held
+
+
+def workspace_of(dataset: ScanDataset) -> np.ndarray:
+    """(2, 3) workspace box from the scan's ground truth, else the paper's workspace."""
+    ws = (dataset.ground_truth or {}).get("workspace")
+    if ws:
+        return np.array([ws["min"], ws["max"]], dtype=float)
+    return np.stack([WORKSPACE_MIN, WORKSPACE_MAX])
+
+
+def field_bounds(dataset: ScanDataset) -> np.ndarray:
+    """The field's box: the workspace, extended down to hold the table top."""
+    b = workspace_of(dataset).copy()
+    b[0, 2] -= BELOW_WORKSPACE
+    return b
+
+
+def validate_inputs(dataset: ScanDataset, kind: str, features: FeatureMaps | None) -> None:
+    """Fails with a clear message on inputs training cannot use (before any training)."""
+    if kind not in FIELD_KINDS:
+        raise ValueError(f"unknown field kind {kind!r}; choose one of {', '.join(FIELD_KINDS)}")
+    if kind == "fusion" and not dataset.has_depth:
+        raise ValueError(f"the fusion field needs depth images but scan {dataset.root} has none for some frames; "
+                         "use --field nerf for RGB-only scans")
+    dataset.validate_images()
+    if features is None:
+        return
+    w, h = dataset.intrinsics.width, dataset.intrinsics.height
+    if tuple(features.image_size) != (w, h):
+        raise ValueError(f"teacher features were computed for {features.image_size[0]}x{features.image_size[1]} "
+                         f"images but scan {dataset.root} is {w}x{h}; recompute them (`f3rm-drake features`)")
+    if features.features.ndim != 4 or features.features.shape[0] != len(dataset):
+        raise ValueError(f"teacher features hold {features.features.shape[0]} frames but the scan has "
+                         f"{len(dataset)}; recompute them")
+    if features.features.shape[-1] != features.feature_dim:
+        raise ValueError(f"teacher features have dimension {features.features.shape[-1]}, "
+                         f"metadata says {features.feature_dim}")
+
+
+def _resolve_teacher(scan_dir: Path, teacher: str | FeatureMaps) -> tuple[str, FeatureMaps | None]:
+    if isinstance(teacher, FeatureMaps):
+        return teacher.teacher, teacher
+    if teacher in BASELINE_TEACHERS:
+        return teacher, None
+    try:
+        from f3rm_drake.teachers import load_features
+    except ImportError as e:
+        raise RuntimeError("f3rm_drake.teachers.load_features is not available; pass FeatureMaps instead") from e
+    return teacher, load_features(scan_dir, teacher)
+
+
+def _baseline_dim(teacher: str, intermediate_dim: int) -> int:
+    return {"density": 1, "rgb": 4, "intermediate": intermediate_dim}[teacher]
+
+
+def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
+                       bounds: np.ndarray, config: FusionConfig | None = None, device: str | torch.device = "cpu",
+                       steps: int | None = None, progress: bool = True, seed: int = 0) -> FusionField:
+    """TSDF geometry from ``frames``' depth, then colour (+ features) distilled into hash-grid heads."""
+    cfg = config or FusionConfig()
+    sdf, grid_bounds = integrate_tsdf(dataset, frames, bounds, cfg.voxel_size, cfg.trunc_voxels, cfg.depth_max,
+                                      progress)
+    feature_dim = features.feature_dim if features is not None else _baseline_dim(teacher, cfg.color_head.hidden_dim)
+    field = FusionField(teacher, feature_dim, grid_bounds, sdf.shape, cfg.trunc_voxels * cfg.voxel_size,
+                        cfg.sigma_max, cfg.surface_width, cfg.color_head,
+                        cfg.feature_head if features is not None else None).to(device)
+    field.set_sdf(torch.from_numpy(sdf).to(device))
+    rng = np.random.default_rng(seed)
+    pts, rgb_rays = depth_guided_samples(field, pixel_rays(dataset, frames, cfg.color_rays_per_view, rng, True),
+                                         cfg.samples_per_ray, cfg.depth_window)
+    terms = [DistillTerm("rgb", pts, rgb_rays.targets, field.color)]
+    params = list(field.color_head.parameters())
+    if features is not None:
+        pts, f_rays = depth_guided_samples(field, feature_rays(dataset, frames, features, True),
+                                           cfg.samples_per_ray, cfg.depth_window)
+        terms.append(DistillTerm("feature", pts, f_rays.targets, field.feature))
+        params += list(field.feature_head.parameters())
+    distill(params, terms, steps if steps is not None else cfg.steps, cfg.rays_per_batch, cfg.lr, device,
+            progress, desc="fusion heads", seed=seed)
+    return field
+
+
+def _cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.cosine_similarity(a.float(), b.float(), dim=-1, eps=1e-8)
+
+
+@torch.no_grad()
+def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int], features: FeatureMaps | None,
+                   max_width: int = 160) -> dict[str, Any]:
+    """Held-out quality: RGB PSNR, depth error, feature cosine (see ``docs/fields.md``).
+
+    RGB and depth are rendered at every ``stride``-th pixel (``stride = W // max_width``);
+    with depth, PSNR counts pixels whose true surface is inside the field's box
+    (``psnr_all`` counts all) and the depth error those inside the workspace;
+    feature cosine is over teacher cells whose true surface is inside the box.
+    """
+    if not frames:
+        return {"heldout_frames": []}
+    intr = dataset.intrinsics
+    stride = max(1, intr.width // max_width)
+    box = field.bounds.cpu().numpy()
+    ws = workspace_of(dataset)
+    se_box, se_all, depth_err, cos = [], [], [], []
+    u, v = image_pixels(intr, stride)
+    for i in frames:
+        X_WC = dataset.frames[i].X_WC
+        r = field.render_pixels(X_WC, intr, u, v, ("rgb", "depth"))
+        rows, cols = (v.numpy() - 0.5).astype(int), (u.numpy() - 0.5).astype(int)
+        gt_rgb = torch.from_numpy(dataset.load_image(i)[rows, cols].astype(np.float32) / 255.0)
+        se = ((r["rgb"].cpu().clamp(0, 1) - gt_rgb) ** 2).mean(-1)
+        se_all.append(se.reshape(-1))
+        if dataset.frames[i].depth_path is not None:
+            gt_d = dataset.load_depth(i)[rows, cols]
+            pts = _backproject(X_WC, intr, u.numpy(), v.numpy(), gt_d)
+            in_box = (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
+            in_ws = (gt_d > 0) & np.all((pts >= ws[0]) & (pts <= ws[1]), -1)
+            se_box.append(se[torch.from_numpy(in_box)])
+            depth_err.append(np.abs(r["depth"].cpu().numpy() - gt_d)[in_ws])
+        if features is not None and field.teacher not in BASELINE_TEACHERS:
+            fu, fv = features.pixel_centres()
+            fu_t, fv_t = torch.as_tensor(fu, dtype=torch.float32), torch.as_tensor(fv, dtype=torch.float32)
+            rf = field.render_pixels(X_WC, intr, fu_t, fv_t, ("feature", "accumulation"))
+            c = _cosine(rf["feature"].cpu(), torch.from_numpy(np.asarray(features.features[i], dtype=np.float32)))
+            if dataset.frames[i].depth_path is not None:
+                d = dataset.load_depth(i)
+                gt_d = d[np.clip(fv.astype(int), 0, d.shape[0] - 1), np.clip(fu.astype(int), 0, d.shape[1] - 1)]
+                pts = _backproject(X_WC, intr, fu, fv, gt_d)
+                mask = (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
+            else:
+                mask = rf["accumulation"].cpu().numpy() > 0.5
+            cos.append(c[torch.from_numpy(mask)])
+    psnr = lambda se: float(-10 * torch.log10(torch.cat(se).mean().clamp(min=1e-10))) if se else None  # noqa: E731
+    out: dict[str, Any] = {"heldout_frames": frames, "eval_stride": stride,
+                           "psnr": psnr(se_box) if se_box else psnr(se_all), "psnr_all": psnr(se_all)}
+    if depth_err:
+        e = np.concatenate(depth_err)
+        out["depth_error_median_m"] = float(np.median(e)) if e.size else None
+        out["depth_error_mean_m"] = float(np.mean(e)) if e.size else None
+    if cos:
+        c = torch.cat(cos)
+        out["feature_cosine_mean"] = float(c.mean()) if c.numel() else None
+    return out
+
+
+def _backproject(X_WC: np.ndarray, intr, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    x = (u - intr.cx) / intr.fx * depth
+    y = (v - intr.cy) / intr.fy * depth
+    p = np.stack([x, y, depth], -1)
+    return p @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+
+def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
+                device: str | torch.device = "cpu", out: str | Path | None = None, *,
+                config: Any = None, resume: bool = False, progress: bool = True,
+                bounds: np.ndarray | None = None, evaluate: bool = True, seed: int = 0) -> BoundedField:
+    """Trains a field on a scan and (with ``out``) writes its scene directory.
+
+    ``teacher``: a teacher registry name (features from ``teachers.load_features``),
+    a baseline name (``density``, ``rgb``, ``intermediate``), or ``FeatureMaps``.
+    ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: a ``FusionConfig``
+    or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint.
+    """
+    scan_dir = Path(scan_dir)
+    dataset = ScanDataset.load(scan_dir)
+    teacher_name, features = _resolve_teacher(scan_dir, teacher)
+    validate_inputs(dataset, field, features)
+    train, held = split_frames(len(dataset))
+    box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
+    device = torch.device(device)
+    t0 = time.perf_counter()
+    if field == "fusion":
+        if resume:
+            raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
+        result: BoundedField = build_fusion_field(dataset, train, teacher_name, features, box, config, device,
+                                                  steps, progress, seed)
+    else:
+        from f3rm_drake.fields.nerf import train_nerf_field
+
+        result = train_nerf_field(dataset, train, teacher_name, features, box, config, device, steps, progress,
+                                  checkpoint_dir=Path(out) if out is not None else None, resume=resume, seed=seed)
+    build_s = time.perf_counter() - t0
+    result.quantize_().eval()
+    result.scan_path = str(scan_dir.resolve())
+    metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
+                               "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
+                               "device": str(device)}
+    if config is not None and dataclasses.is_dataclass(config):
+        metrics["config"] = dataclasses.asdict(config)
+    if evaluate:
+        metrics.update(evaluate_field(result, dataset, held, features))
+    if out is not None:
+        result.save(str(out), metrics=metrics)
+    result.metrics = metrics
+    return result

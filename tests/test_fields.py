@@ -1,0 +1,223 @@
+"""Feature fields: hash encoding, fusion geometry + distillation, scene directories, input checks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.fields import load_field, train_field
+from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
+from f3rm_drake.fields.fusion import FusionConfig
+from f3rm_drake.fields.heads import HeadConfig
+from f3rm_drake.fields.synthetic import FeatureFunction, render_view, synthetic_features, write_synthetic_scan
+from f3rm_drake.fields.training import split_frames
+from f3rm_drake.teachers.base import FeatureMaps
+
+FEATURE_DIM = 16
+#: Small heads keep the tests fast; the defaults are exercised by the benchmark.
+SMALL_FUSION = FusionConfig(
+    feature_head=HeadConfig(HashEncodingConfig(8, 4, 15, 16, 128), num_frequencies=4, hidden_dim=64),
+    color_head=HeadConfig(HashEncodingConfig(8, 2, 15, 16, 256), num_frequencies=0, hidden_dim=32, num_layers=1),
+    steps=100, rays_per_batch=1024, samples_per_ray=2, color_rays_per_view=2048)
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    return write_synthetic_scan(tmp_path_factory.mktemp("scan") / "scan", views=12, width=160, height=90)
+
+
+@pytest.fixture(scope="module")
+def function():
+    return FeatureFunction(FEATURE_DIM, seed=1)
+
+
+@pytest.fixture(scope="module")
+def features(scan, function):
+    return synthetic_features(ScanDataset.load(scan), function)
+
+
+@pytest.fixture(scope="module")
+def fusion_scene(scan, features, tmp_path_factory):
+    out = tmp_path_factory.mktemp("scene") / "scene"
+    field = train_field(scan, features, "fusion", out=out, config=SMALL_FUSION, progress=False)
+    return field, out
+
+
+def _reference_hash_encoding(enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
+    """Direct per-level, per-corner Instant-NGP encoding (independent of the vectorised code)."""
+    cfg, primes, table = enc.config, (1, 2654435761, 805459861), 2 ** enc.config.log2_table_size
+    out = []
+    for level in range(cfg.num_levels):
+        r = int(enc.resolutions[level])
+        pos = x * r
+        base = pos.detach().floor().clamp(max=r - 1)
+        frac = pos - base
+        acc = 0
+        for corner in range(8):
+            c = torch.tensor([(corner >> k) & 1 for k in range(3)])
+            v = base.long() + c
+            if (r + 1) ** 3 <= table:
+                i = v[:, 0] + (r + 1) * v[:, 1] + (r + 1) ** 2 * v[:, 2]
+            else:
+                i = ((v[:, 0] * primes[0]) ^ (v[:, 1] * primes[1]) ^ (v[:, 2] * primes[2])) % table
+            weight = torch.where(c.bool(), frac, 1 - frac).prod(-1)
+            acc = acc + weight[:, None] * enc.table[i + enc._offsets[level]]
+        out.append(acc)
+    return torch.cat(out, -1)
+
+
+def test_hash_encoding_matches_reference_and_is_differentiable_in_points():
+    enc = HashEncoding(HashEncodingConfig(6, 2, 12, 4, 64, init_scale=1.0))
+    assert enc._dense_levels and enc._hashed_levels  # both indexing modes exercised
+    x = torch.rand(300, 3, dtype=torch.float32, requires_grad=True)
+    out, ref = enc(x), _reference_hash_encoding(enc, x)
+    torch.testing.assert_close(out, ref)
+    g = torch.autograd.grad(out.sum(), x)[0]
+    g_ref = torch.autograd.grad(ref.sum(), x)[0]
+    torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-3)
+    assert g.abs().sum() > 0
+    # the gradient is the derivative: central differences inside one cell
+    x0 = torch.full((1, 3), 0.3131)
+    eps = 1e-4
+    for axis in range(3):
+        dx = torch.zeros(1, 3)
+        dx[0, axis] = eps
+        with torch.no_grad():
+            fd = (enc(x0 + dx).sum() - enc(x0 - dx).sum()) / (2 * eps)
+        xg = x0.clone().requires_grad_(True)
+        ag = torch.autograd.grad(enc(xg).sum(), xg)[0][0, axis]
+        assert abs(float(fd) - float(ag)) < 1e-2 * max(1.0, abs(float(ag)))
+
+
+def test_fusion_recovers_depth_colour_and_features(fusion_scene):
+    field, out = fusion_scene
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["heldout_frames"] == [0, 10]
+    assert m["depth_error_median_m"] < 0.003  # exact synthetic depth, 4 mm voxels
+    assert m["psnr"] > 24.0
+    assert m["feature_cosine_mean"] > 0.9
+
+
+def test_distilled_field_matches_known_feature_function_at_surface_points(fusion_scene, scan, function):
+    field, _ = fusion_scene
+    ds = ScanDataset.load(scan)
+    _, held = split_frames(len(ds))
+    ws = np.array([[0.1, -0.4, -0.02], [0.8, 0.4, 0.35]])
+    cos = []
+    for i in held:
+        jj, ii = np.meshgrid(np.arange(4, 160, 6) + 0.5, np.arange(4, 90, 6) + 0.5)
+        pts, depth, label = render_view(ds.frames[i].X_WC, ds.intrinsics, jj, ii)
+        ok = (depth > 0) & np.all((pts > ws[0]) & (pts < ws[1]), -1)
+        with torch.no_grad():
+            pred = field.feature(torch.as_tensor(pts[ok], dtype=torch.float32))
+        cos.append(torch.nn.functional.cosine_similarity(pred, torch.from_numpy(function(pts[ok], label[ok])), -1))
+    cos = torch.cat(cos)
+    assert cos.numel() > 50
+    assert float(cos.mean()) >= 0.9
+
+
+def test_scene_round_trip_is_identical(fusion_scene, scan):
+    field, out = fusion_scene
+    loaded = load_field(out)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["format"] == "f3rm-drake-field" and cfg["version"] == 1
+    assert cfg["teacher"] == "synthetic" and cfg["feature_dim"] == FEATURE_DIM
+    assert cfg["scan"] == str(scan.resolve())
+    x = torch.rand(200, 3) * (field.bounds[1] - field.bounds[0]) + field.bounds[0]
+    with torch.no_grad():
+        for fn in ("density", "color", "feature"):
+            torch.testing.assert_close(getattr(loaded, fn)(x), getattr(field, fn)(x), rtol=0, atol=0)
+    ds = ScanDataset.load(scan)
+    intr = ds.intrinsics.scaled(40, 22)
+    a = field.render(ds.frames[0].X_WC, intr)
+    b = loaded.render(ds.frames[0].X_WC, intr)
+    for key in ("rgb", "depth", "feature"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    assert a["feature"].shape == (22, 40, FEATURE_DIM)
+    assert float(a["depth"].max()) > 0.2
+
+
+def test_truncated_or_mismatched_scene_fails_clearly(fusion_scene, tmp_path):
+    _, out = fusion_scene
+    bad = tmp_path / "truncated"
+    shutil.copytree(out, bad)
+    data = (bad / "weights.pt").read_bytes()
+    (bad / "weights.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        load_field(bad)
+    cfg = json.loads((out / "config.json").read_text())
+    (bad / "weights.pt").write_bytes(data)
+    cfg["version"] = 99
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="version 99"):
+        load_field(bad)
+    cfg["version"] = 1
+    cfg["field"]["feature_head"]["hidden_dim"] = 32  # weights of another architecture
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="does not fit"):
+        load_field(bad)
+    (bad / "config.json").write_text(json.dumps(cfg)[:40])
+    with pytest.raises(ValueError, match="truncated"):
+        load_field(bad)
+    with pytest.raises(FileNotFoundError, match="scene directory not found"):
+        load_field(tmp_path / "missing")
+
+
+def _copy_scan(scan, tmp_path):
+    dst = tmp_path / "scan"
+    shutil.copytree(scan, dst)
+    return dst
+
+
+def _edit_transforms(scan_dir, fn):
+    path = scan_dir / "transforms.json"
+    meta = json.loads(path.read_text())
+    fn(meta)
+    path.write_text(json.dumps(meta))
+
+
+def test_inconsistent_inputs_fail_before_training(scan, features, tmp_path, monkeypatch):
+    import f3rm_drake.fields.training as training
+
+    def no_training(*a, **k):
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(training, "build_fusion_field", no_training)
+    # an image of another size
+    s = _copy_scan(scan, tmp_path / "size")
+    cv2.imwrite(str(s / "images" / "frame_00003.png"), np.zeros((45, 80, 3), np.uint8))
+    with pytest.raises(ValueError, match="80x45 but the scan's intrinsics say 160x90"):
+        train_field(s, features, "fusion", progress=False)
+    # a non-rigid and a non-finite pose
+    s = _copy_scan(scan, tmp_path / "pose")
+    _edit_transforms(s, lambda m: m["frames"][2]["transform_matrix"][0].__setitem__(0, 2.0))
+    with pytest.raises(ValueError, match="not a finite rigid"):
+        train_field(s, features, "fusion", progress=False)
+    _edit_transforms(s, lambda m: m["frames"][2].__setitem__("transform_matrix", [[float("nan")] * 4] * 4))
+    with pytest.raises(ValueError, match="not a finite rigid"):
+        train_field(s, features, "fusion", progress=False)
+    # a missing file
+    s = _copy_scan(scan, tmp_path / "missing")
+    (s / "images" / "frame_00005.png").unlink()
+    with pytest.raises(FileNotFoundError, match="frame_00005.png"):
+        train_field(s, features, "fusion", progress=False)
+    # no depth for fusion
+    s = _copy_scan(scan, tmp_path / "nodepth")
+    _edit_transforms(s, lambda m: [f.pop("depth_file_path") for f in m["frames"]])
+    with pytest.raises(ValueError, match="needs depth"):
+        train_field(s, features, "fusion", progress=False)
+    # features for a different image size, or another number of frames
+    other = FeatureMaps(features.features, features.cell_to_pixel, "synthetic", FEATURE_DIM, (320, 180))
+    with pytest.raises(ValueError, match="320x180"):
+        train_field(scan, other, "fusion", progress=False)
+    fewer = FeatureMaps(features.features[:5], features.cell_to_pixel, "synthetic", FEATURE_DIM, (160, 90))
+    with pytest.raises(ValueError, match="5 frames"):
+        train_field(scan, fewer, "fusion", progress=False)
+    with pytest.raises(ValueError, match="unknown field kind"):
+        train_field(scan, features, "voxels", progress=False)
