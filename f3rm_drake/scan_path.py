@@ -114,22 +114,22 @@ def helical_scan_poses(num_views: int = DEFAULT_VIEWS,
     return np.stack([look_at(p, config.center) for p in helical_scan_positions(num_views, config)])
 
 
-def perturb_poses(X_WC: np.ndarray, rotation_deg: float, translation_m: float, seed: int = 0) -> np.ndarray:
-    """Camera poses with simulated calibration error, one draw per view (seeded).
+def pose_noise_transforms(num_views: int, rotation_deg: float, translation_m: float,
+                          seed: int = 0) -> np.ndarray:
+    """(N, 4, 4) random rigid motions X_CN simulating calibration error (seeded).
 
-    Each pose is right-multiplied by a random rigid motion in the camera frame:
-    a rotation vector and a translation, each Gaussian with root-mean-square
-    size ``rotation_deg`` (degrees) and ``translation_m`` (metres).
+    A written pose is ``X_WC @ X_CN[i]``: a motion in the camera frame whose
+    rotation vector and translation are Gaussian with root-mean-square size
+    ``rotation_deg`` (degrees) and ``translation_m`` (metres). Zero noise
+    gives identities.
     """
     if rotation_deg < 0 or translation_m < 0:
         raise ValueError(f"pose noise must be non-negative, got rotation {rotation_deg} deg, "
                          f"translation {translation_m} m")
-    X_WC = np.asarray(X_WC, dtype=float)
     rng = np.random.default_rng(seed)
-    n = len(X_WC)
-    rotvec = rng.normal(scale=np.radians(rotation_deg) / np.sqrt(3), size=(n, 3))
-    shift = rng.normal(scale=translation_m / np.sqrt(3), size=(n, 3))
-    X_CN = np.tile(np.eye(4), (n, 1, 1))
+    rotvec = rng.normal(scale=np.radians(rotation_deg) / np.sqrt(3), size=(num_views, 3))
+    shift = rng.normal(scale=translation_m / np.sqrt(3), size=(num_views, 3))
+    X_CN = np.tile(np.eye(4), (num_views, 1, 1))
     X_CN[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
     X_CN[:, :3, 3] = shift
-    return X_WC @ X_CN
+    return X_CN

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from pydrake.geometry import (
@@ -55,7 +56,7 @@ from f3rm_drake.scan_path import (
     ScanPathConfig,
     d415_intrinsics,
     helical_scan_poses,
-    perturb_poses,
+    pose_noise_transforms,
 )
 from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.selfie_stick import (
@@ -152,7 +153,12 @@ class Capture:
 
 
 class ImageRecorder(LeafSystem):
-    """Records colour, depth, labels and the camera pose on each forced publish."""
+    """Records colour, depth, labels and the camera pose on each forced publish.
+
+    Each :class:`Capture` goes to ``sink`` (``run_scan`` writes it straight to
+    disk, so full-size images never pile up in memory); the default sink
+    keeps it in ``captures``.
+    """
 
     def __init__(self) -> None:
         super().__init__()
@@ -162,13 +168,14 @@ class ImageRecorder(LeafSystem):
         self.DeclareAbstractInputPort("X_WC", AbstractValue.Make(RigidTransform()))
         self.DeclareForcedPublishEvent(self._record)
         self.captures: list[Capture] = []
+        self.sink: Callable[[Capture], None] = self.captures.append
 
     def _record(self, context) -> None:
         rgb = self.get_input_port(0).Eval(context).data[..., :3].copy()
         depth = self.get_input_port(1).Eval(context).data[..., 0].copy()
         labels = labels_to_ids(self.get_input_port(2).Eval(context).data)
         X_WC = self.get_input_port(3).Eval(context).GetAsMatrix4()
-        self.captures.append(Capture(rgb, depth, labels, X_WC, context.get_time()))
+        self.sink(Capture(rgb, depth, labels, X_WC, context.get_time()))
 
 
 @dataclasses.dataclass
@@ -346,12 +353,16 @@ def _hold_scene_still(station: ScanStation, context) -> None:
 
 
 def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
-                  progress: bool = True) -> list[Capture]:
-    """Moves through ``q_views`` (kinematically, or simulated) and records each view."""
+                  sink: Callable[[Capture], None] | None = None, progress: bool = True) -> list[Capture]:
+    """Moves through ``q_views`` (kinematically, or simulated) and records each view.
+
+    Captures go to ``sink`` in view order; without one they are returned.
+    """
     plant, recorder = station.plant, station.recorder
     plant_context = plant.GetMyContextFromRoot(context)
     recorder_context = recorder.GetMyContextFromRoot(context)
     recorder.captures.clear()
+    recorder.sink = sink or recorder.captures.append
     viz = station.visualizer
     if viz is not None:
         viz.StartRecording(False)
@@ -383,20 +394,21 @@ def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
     return list(recorder.captures)
 
 
-def fuse_point_cloud(captures: list[Capture], intrinsics: CameraIntrinsics, voxel: float = 0.005,
-                     max_points_per_view: int = 20000) -> tuple[np.ndarray, np.ndarray]:
-    """Coloured points (xyz (M, 3), rgb (M, 3) uint8) fused from the depth images,
-    cropped to the table around the workspace and voxel-downsampled (open3d)."""
+def view_points(capture: Capture, intrinsics: CameraIntrinsics,
+                max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """About ``max_points`` coloured world points (xyz (M, 3), rgb (M, 3) uint8)
+    from one view's depth, cropped to the workspace +- 10 cm."""
+    stride = max(1, int(np.ceil(np.sqrt(intrinsics.width * intrinsics.height / max_points))))
+    lo, hi = WORKSPACE_MIN - 0.1, WORKSPACE_MAX + 0.1
+    pts, uv = backproject_depth(capture.depth, intrinsics, capture.X_WC, stride)
+    keep = np.all((pts >= lo) & (pts <= hi), axis=1)
+    return pts[keep], capture.rgb[uv[keep, 1], uv[keep, 0]]
+
+
+def fuse_points(xyz: list[np.ndarray], rgb: list[np.ndarray], voxel: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """One point cloud from per-view points, voxel-downsampled with open3d."""
     import open3d as o3d
 
-    stride = max(1, int(np.ceil(np.sqrt(intrinsics.width * intrinsics.height / max_points_per_view))))
-    lo, hi = WORKSPACE_MIN - [0.1, 0.1, 0.1], WORKSPACE_MAX + [0.1, 0.1, 0.1]
-    xyz, rgb = [], []
-    for c in captures:
-        pts, uv = backproject_depth(c.depth, intrinsics, c.X_WC, stride)
-        keep = np.all((pts >= lo) & (pts <= hi), axis=1)
-        xyz.append(pts[keep])
-        rgb.append(c.rgb[uv[keep, 1], uv[keep, 0]])
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(xyz)))
     cloud.colors = o3d.utility.Vector3dVector(np.concatenate(rgb) / 255.0)
     cloud = cloud.voxel_down_sample(voxel)
@@ -458,25 +470,29 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
     context = station.diagram.CreateDefaultContext()
     X_desired = helical_scan_poses(views, path)
     q_views = solve_view_configurations(station, context, X_desired, np.asarray(path.center), progress)
-    captures = capture_views(station, context, q_views, mode, progress)
-
-    X_true = np.stack([c.X_WC for c in captures])
-    X_written = perturb_poses(X_true, rot_deg, trans_m, seed) if (rot_deg or trans_m) else X_true
-    ground_truth.update(format=GROUND_TRUTH_FORMAT, version=GROUND_TRUTH_VERSION)
-    ground_truth["scene"] = {**ground_truth.get("scene", {}), "directory": "scene"}
-    ground_truth["cameras"] = {
-        "noise": {"rotation_deg": rot_deg, "translation_m": trans_m, "seed": int(seed)},
-        "mode": mode,
-        "true_X_WC": X_true,
-        "q_panda": q_views,
-    }
+    X_CN = pose_noise_transforms(views, rot_deg, trans_m, seed)
+    X_true, points = [], []
     with ScanWriter(out, intrinsics, overwrite=overwrite) as writer:
-        for c, X in zip(captures, X_written):
-            writer.add_frame(c.rgb, X, depth_m=c.depth, labels=c.labels)
+        def write(capture: Capture) -> None:
+            writer.add_frame(capture.rgb, capture.X_WC @ X_CN[len(X_true)], depth_m=capture.depth,
+                             labels=capture.labels)
+            X_true.append(capture.X_WC)
+            if meshcat is not None:
+                points.append(view_points(capture, intrinsics))
+
+        capture_views(station, context, q_views, mode, write, progress)
         shutil.copytree(scene_dir, writer.staging_dir / "scene")
+        ground_truth.update(format=GROUND_TRUTH_FORMAT, version=GROUND_TRUTH_VERSION)
+        ground_truth["scene"] = {**ground_truth.get("scene", {}), "directory": "scene"}
+        ground_truth["cameras"] = {
+            "noise": {"rotation_deg": rot_deg, "translation_m": trans_m, "seed": int(seed)},
+            "mode": mode,
+            "true_X_WC": np.stack(X_true),
+            "q_panda": q_views,
+        }
         writer.ground_truth = ground_truth
     if meshcat is not None:
-        xyz, rgb = fuse_point_cloud(captures, intrinsics)
-        show_scan_in_meshcat(meshcat, X_written, intrinsics, xyz, rgb)
+        xyz, rgb = fuse_points([p[0] for p in points], [p[1] for p in points])
+        show_scan_in_meshcat(meshcat, np.stack(X_true) @ X_CN, intrinsics, xyz, rgb)
         atomic_write_bytes(html, meshcat.StaticHtml().encode())
     return out

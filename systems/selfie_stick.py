@@ -31,7 +31,6 @@ from pydrake.geometry import (
     PerceptionProperties,
     ProximityProperties,
     RenderCameraCore,
-    RenderEngineVtkParams,
     RenderLabel,
     Rgba,
     SceneGraph,
@@ -43,7 +42,7 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from f3rm_drake.data.scan import CameraIntrinsics
 from f3rm_drake.systems.drake_models import make_parser
-from f3rm_drake.systems.world import ROBOT_LABEL, set_render_label
+from f3rm_drake.systems.world import ROBOT_LABEL, render_engine_params, set_render_label
 
 D415_URL = "package://drake_models/realsense2_description/urdf/d415.urdf"
 RENDERER = "f3rm_vtk"
@@ -176,7 +175,7 @@ def add_renderer(scene_graph: SceneGraph) -> None:
     if not any(isinstance(f, _QuietGltfExtensions) for f in drake_log.filters):
         drake_log.addFilter(_QuietGltfExtensions())
     if not scene_graph.HasRenderer(RENDERER):
-        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(render_engine_params()))
 
 
 def render_cameras(intrinsics: CameraIntrinsics) -> tuple[ColorRenderCamera, DepthRenderCamera]:

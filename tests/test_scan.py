@@ -10,7 +10,7 @@ import pytest
 from f3rm_drake import cli
 from f3rm_drake.data.scan import ScanDataset, backproject_depth
 from f3rm_drake.scan_path import ScanPathConfig, d415_intrinsics, helical_scan_poses, look_at
-from f3rm_drake.systems.scan import Capture, ScanUnreachableError, fuse_point_cloud, run_scan
+from f3rm_drake.systems.scan import Capture, ScanUnreachableError, fuse_points, run_scan, view_points
 from f3rm_drake.systems.world import ROBOT_LABEL, TABLE_LABEL
 
 
@@ -151,9 +151,9 @@ def test_dynamic_mode_puts_the_camera_where_kinematic_mode_does(tiny_scan, tmp_p
 
 def test_fused_point_cloud_lies_on_the_scene(tiny_scan):
     ds = ScanDataset.load(tiny_scan)
-    captures = [Capture(ds.load_image(i), ds.load_depth(i), ds.load_labels(i), ds.poses[i], 0.0)
-                for i in range(len(ds))]
-    xyz, rgb = fuse_point_cloud(captures, ds.intrinsics, voxel=0.01)
+    views = [view_points(Capture(ds.load_image(i), ds.load_depth(i), ds.load_labels(i), ds.poses[i], 0.0),
+                         ds.intrinsics) for i in range(len(ds))]
+    xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=0.01)
     assert len(xyz) > 1000 and rgb.shape == xyz.shape and rgb.dtype == np.uint8
     # Most points are on the table top (z = 0); the rest stand on it (objects).
     assert np.mean(np.abs(xyz[:, 2]) < 0.005) > 0.5
