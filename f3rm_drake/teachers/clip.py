@@ -22,6 +22,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
+from f3rm_drake.teachers.imports import guard_triton
 from f3rm_drake.teachers.preprocess import interpolate_pos_embed
 from f3rm_drake.teachers.weights import Weights
 
@@ -31,6 +32,7 @@ def load_open_clip(arch: str, weights: Weights, device: str = "cpu") -> torch.nn
     """The open_clip model ``arch`` with ``weights`` (OpenAI QuickGELU variant),
     in eval mode on ``device``; built once per process."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    guard_triton()
     import open_clip
 
     if weights.source == "random":
@@ -105,6 +107,7 @@ class CLIPTextEncoder:
     """texts -> (n, D) L2-normalised CLIP text embeddings on ``device``."""
 
     def __init__(self, arch: str, weights: Weights, device: str | torch.device = "cpu") -> None:
+        guard_triton()
         import open_clip
 
         self.device = torch.device(device)

@@ -15,6 +15,7 @@ import os
 import torch
 import torch.nn.functional as F
 
+from f3rm_drake.teachers.imports import guard_triton
 from f3rm_drake.teachers.preprocess import interpolate_pos_embed
 from f3rm_drake.teachers.weights import Weights
 
@@ -23,6 +24,7 @@ from f3rm_drake.teachers.weights import Weights
 def load_timm_vit(arch: str, weights: Weights, device: str = "cpu") -> torch.nn.Module:
     """The timm model ``arch`` with ``weights``, eval mode, built once per process."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    guard_triton()
     import timm
 
     if weights.source == "random":
