@@ -527,7 +527,7 @@ def make_screwdriver(rng: np.random.Generator, demo: int | None = None, standing
 def make_holder(rng: np.random.Generator, shaft_length: float) -> SceneObject:
     """A welded screwdriver stand: a plate with a hole, on two legs, taller than the shaft."""
     color, material = choice(rng, (("brown", "wood"), ("black", "plastic"), ("grey", "metal")))
-    height, side, hole, plate = shaft_length + 0.015, 0.07, 0.014, 0.012
+    height, side, hole, plate = shaft_length + 0.015, 0.07, 0.010, 0.012
     desc = f"a {color} {material} screwdriver holder"
     z = height - 0.5 * plate
     w = 0.5 * (side - hole)

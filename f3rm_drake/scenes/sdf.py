@@ -33,6 +33,7 @@ POINT_CONTACT_STIFFNESS = 2.0e4
 #: Object pieces are rigid hydroelastic: against the compliant table the contact is a smooth
 #: pressure patch (point contact chatters on flat faces); object-object contact uses points.
 HYDRO_RESOLUTION = 0.01
+SOFT_MODULUS = 1e7
 
 
 def _fmt(values) -> str:
@@ -73,20 +74,28 @@ def _geometry_xml(prim: Primitive) -> str:
     return f"<drake:ellipsoid><a>{s[0]:.6g}</a><b>{s[1]:.6g}</b><c>{s[2]:.6g}</c></drake:ellipsoid>"
 
 
-_PROXIMITY = (f"<drake:proximity_properties><drake:rigid_hydroelastic/>"
-              f"<drake:mesh_resolution_hint>{HYDRO_RESOLUTION}</drake:mesh_resolution_hint>"
-              f"<drake:mu_dynamic>{FRICTION[1]}</drake:mu_dynamic>"
-              f"<drake:mu_static>{FRICTION[0]}</drake:mu_static>"
-              f"<drake:point_contact_stiffness>{POINT_CONTACT_STIFFNESS:g}</drake:point_contact_stiffness>"
-              f"<drake:hunt_crossley_dissipation>5</drake:hunt_crossley_dissipation>"
-              f"</drake:proximity_properties>")
+def _contact(obj: SceneObject, prim: Primitive) -> str:
+    """Welded objects are soft (like the table), so free rigid pieces resting on them get smooth
+    hydroelastic contact; smooth spheres / ellipsoids use point contact; the rest is rigid."""
+    if obj.welded:
+        return "soft"
+    return "point" if prim.kind in ("sphere", "ellipsoid") else "rigid"
 
 
-_SOFT_PROXIMITY = (f"<drake:proximity_properties><drake:compliant_hydroelastic/>"
-                   f"<drake:hydroelastic_modulus>1e7</drake:hydroelastic_modulus>"
-                   f"<drake:hunt_crossley_dissipation>10</drake:hunt_crossley_dissipation>"
-                   f"<drake:mu_dynamic>{FRICTION[1]}</drake:mu_dynamic>"
-                   f"<drake:mu_static>{FRICTION[0]}</drake:mu_static></drake:proximity_properties>")
+def _proximity(contact: str) -> str:
+    """Contact properties: "rigid" hydroelastic (flat-faced pieces against the soft table), "point"
+    (smooth spheres / ellipsoids: a unique contact point, where a tessellated hydroelastic
+    sphere would roll) or "soft" hydroelastic (welded objects, drake_models tetrahedral meshes)."""
+    model = {"rigid": f"<drake:rigid_hydroelastic/><drake:mesh_resolution_hint>{HYDRO_RESOLUTION}"
+                      f"</drake:mesh_resolution_hint>",
+             "point": "",
+             "soft": f"<drake:compliant_hydroelastic/><drake:hydroelastic_modulus>{SOFT_MODULUS:g}"
+                     f"</drake:hydroelastic_modulus><drake:mesh_resolution_hint>{HYDRO_RESOLUTION}"
+                     f"</drake:mesh_resolution_hint>"}[contact]
+    return (f"<drake:proximity_properties>{model}<drake:mu_dynamic>{FRICTION[1]}</drake:mu_dynamic>"
+            f"<drake:mu_static>{FRICTION[0]}</drake:mu_static>"
+            f"<drake:point_contact_stiffness>{POINT_CONTACT_STIFFNESS:g}</drake:point_contact_stiffness>"
+            f"<drake:hunt_crossley_dissipation>5</drake:hunt_crossley_dissipation></drake:proximity_properties>")
 
 
 def inertia(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
@@ -112,14 +121,15 @@ def object_sdf(obj: SceneObject, mesh_files: dict[str, str]) -> str:
         lines.append(f'      <visual name="{part.name}"><geometry><mesh><uri>{uri}</uri></mesh></geometry></visual>')
         for i, prim in enumerate(part.collision):
             lines.append(f'      <collision name="{part.name}_collision_{i}">{_sdf_pose(prim.X)}'
-                         f"<geometry>{_geometry_xml(prim)}</geometry>{_PROXIMITY}</collision>")
+                         f"<geometry>{_geometry_xml(prim)}</geometry>"
+                         f"{_proximity(_contact(obj, prim))}</collision>")
         for i, url in enumerate(part.collision_urls):
             if url.endswith(".vtk"):  # a tetrahedral mesh: soft (compliant) hydroelastic, as drake_models has it
                 lines.append(f'      <collision name="{part.name}_collision_{i}"><geometry><mesh><uri>{url}</uri>'
-                             f"</mesh></geometry>{_SOFT_PROXIMITY}</collision>")
+                             f"</mesh></geometry>{_proximity('soft')}</collision>")
             else:
                 lines.append(f'      <collision name="{part.name}_collision_{i}"><geometry><mesh><uri>{url}</uri>'
-                             f"<drake:declare_convex/></mesh></geometry>{_PROXIMITY}</collision>")
+                             f"<drake:declare_convex/></mesh></geometry>{_proximity('rigid')}</collision>")
     lines += ["    </link>", "  </model>", "</sdf>", ""]
     return "\n".join(lines)
 
