@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-import json
+import base64
+import re
 
 import numpy as np
 import pytest
@@ -146,7 +147,12 @@ def test_dynamic_mode_puts_the_camera_where_kinematic_mode_does(tiny_scan, tmp_p
     assert np.linalg.norm(X_k[:, :3, 3] - X_d[:, :3, 3], axis=1).max() < 0.003
     cos = (np.einsum("nij,nij->n", X_k[:, :3, :3], X_d[:, :3, :3]) - 1) / 2
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.3
-    assert html.read_text()[:200].lstrip().lower().startswith("<!doctype html>")
+    page = html.read_text()
+    assert page[:200].lstrip().lower().startswith("<!doctype html>")
+    # Meshcat embeds its commands as base64 msgpack: the frustums and the cloud are there.
+    decoded = b"".join(base64.b64decode(c + "=" * (-len(c) % 4))
+                       for c in re.findall(r"[A-Za-z0-9+/=]{100,}", page))
+    assert b"scan/cameras" in decoded and b"scan/point_cloud" in decoded
 
 
 def test_fused_point_cloud_lies_on_the_scene(tiny_scan):
