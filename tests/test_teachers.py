@@ -322,3 +322,16 @@ def test_image_teacher_end_to_end_random_init(scan):
     assert np.isfinite(np.asarray(fm.features, dtype=np.float32)).all()
     with pytest.raises(ValueError, match="field baseline"):
         extract_features(scan, "density")
+
+
+def test_cli_lists_teachers_and_writes_oracle_features(scan, capsys):
+    from f3rm_drake.cli import main
+
+    assert main(["teachers"]) == 0
+    out = capsys.readouterr().out
+    for name in TEACHERS:
+        assert name in out
+    assert "PRIVILEGED" in out and "98x55" in out and "42x24" in out
+    assert main(["features", "--data", str(scan), "--teacher", "sim-oracle", "--no-progress"]) == 0
+    assert "PRIVILEGED" in capsys.readouterr().out
+    assert load_features(scan, "sim-oracle").features.shape == (2, 6, 8, 384)

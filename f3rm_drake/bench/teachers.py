@@ -57,6 +57,19 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
             "ok": ("yes" if ips >= target else "NO") if target is not None else "-"}
 
 
+def free_models() -> None:
+    """Drops the per-process model caches (one teacher's models at a time in memory)."""
+    import gc
+
+    from f3rm_drake.teachers.clip import load_open_clip
+    from f3rm_drake.teachers.dino import load_timm_vit
+    from f3rm_drake.teachers.teacher import build_network
+
+    for cached in (build_network, load_open_clip, load_timm_vit):
+        cached.cache_clear()
+    gc.collect()
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m f3rm_drake.bench teachers", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -78,6 +91,7 @@ def main(argv: list[str]) -> int:
             n = max(args.batch_size, args.images // 2 if dtype == "fp32" else args.images)
             rows.append(bench_teacher(name, dtype, n, args.batch_size, args.device))
             print_table(rows[-1:])
+        free_models()
     print_table(rows, title="\nteachers at 1280x720 (random weights)")
     print(f"load average after: {os.getloadavg()[0]:.1f}")
     return 0
