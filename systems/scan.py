@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     CollisionFilterDeclaration,
     GeometrySet,
@@ -31,17 +32,18 @@ from pydrake.geometry import (
     MeshcatParams,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
-    Role,
     Rgba,
+    Role,
+    SceneGraph,
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import ModelInstanceIndex
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.solvers import Solve
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import InverseDynamicsController
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 from pydrake.trajectories import PiecewisePolynomial
@@ -49,6 +51,7 @@ from tqdm import tqdm
 
 from f3rm_drake.data.scan import CameraIntrinsics, ScanWriter, backproject_depth
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.scan_path import (
     DEFAULT_HEIGHT,
     DEFAULT_VIEWS,
@@ -58,6 +61,7 @@ from f3rm_drake.scan_path import (
     helical_scan_poses,
     pose_noise_transforms,
 )
+from f3rm_drake.scenes import SCENE_FILE
 from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.selfie_stick import (
     FINGER_GRIP_POSITION,
@@ -68,7 +72,6 @@ from f3rm_drake.systems.selfie_stick import (
     labels_to_ids,
     robot_bodies,
 )
-from f3rm_drake.scenes import SCENE_FILE
 from f3rm_drake.systems.world import add_panda, add_scene, add_world, load_scene_ground_truth
 
 MODES = ("kinematic", "dynamic")
@@ -184,8 +187,8 @@ class ScanStation:
 
     diagram: Diagram
     plant: MultibodyPlant
-    scene_graph: object
-    panda: object
+    scene_graph: SceneGraph
+    panda: ModelInstanceIndex
     stick: SelfieStick
     recorder: ImageRecorder
     controller: ScanController | None
@@ -447,8 +450,6 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
     self-contained page (scene, frustums, fused point cloud). Nothing is
     left at ``out`` when anything fails.
     """
-    from f3rm_drake.io import atomic_write_bytes
-
     scene_dir, out = Path(scene_dir), Path(out)
     if int(views) < 1:
         raise ValueError(f"a scan needs at least one view, got --views {views}")

@@ -25,7 +25,6 @@ from pydrake.geometry import (
     DepthRange,
     DepthRenderCamera,
     GeometryInstance,
-    GeometrySet,
     MakePhongIllustrationProperties,
     MakeRenderEngineVtk,
     PerceptionProperties,
