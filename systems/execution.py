@@ -19,11 +19,11 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from pydrake.geometry import Meshcat, QueryObject
+from pydrake.geometry import Meshcat, MeshcatParams, QueryObject
 from pydrake.math import RigidTransform
 from pydrake.trajectories import PiecewisePolynomial
 
-from f3rm_drake.io import read_json
+from f3rm_drake.io import atomic_write_bytes, read_json
 from f3rm_drake.systems.controllers import (
     ARM_DOFS,
     Q_HOME,
@@ -133,9 +133,12 @@ class TrialScene:
         raise ValueError(f"no object named {name!r} in the scene (have "
                          f"{[o['name'] for o in self.ground_truth['objects']]})")
 
-    def target(self) -> str | None:
-        """Name of the scene's task target object (role "target"), if any."""
-        return next((o["name"] for o in self.ground_truth["objects"] if o.get("role") == "target"), None)
+    def target(self, task: str | None = None) -> str | None:
+        """The scene's target object for ``task``: the first with role "target" and
+        ground-truth poses for the task (else the first target), if any."""
+        targets = [o for o in self.ground_truth["objects"] if o.get("role") == "target"]
+        with_task = [o for o in targets if task in o.get("task_poses", {})]
+        return (with_task or targets or [{"name": None}])[0]["name"]
 
 
 @dataclasses.dataclass
@@ -437,17 +440,17 @@ class Trial:
         return self.object_poses()[name] @ X_WO0.inverse() @ X_WF0
 
     def carry(self, X_WG: RigidTransform, held: Sequence[str], release: bool = True,
-              pre_distance: float | None = None) -> str:
-        """Moves the held objects to ``X_WG`` (through a pre-pose ``pre_distance``
-        back along the approach), opens the hand and backs off; "ok" or why not."""
+              above: float | None = None) -> str:
+        """Moves the held objects to ``X_WG`` (lowered from a pre-pose ``above`` it,
+        default ``pregrasp_distance``), opens the hand and rises back; "ok" or why not."""
         cfg = self.config.planning
-        pre_distance = cfg.pregrasp_distance if pre_distance is None else pre_distance
+        above = cfg.pregrasp_distance if above is None else above
         planner = self.planner()
         for name in held:  # the held object moves with the hand: ignore it while planning
             for body in planner.object_bodies(name):
                 planner.checker.SetCollisionFilteredWithAllBodies(body)
         q_now = self.station.panda_positions()[:ARM_DOFS]
-        q_pre = planner.solve_ik(gripper_offset(X_WG, -pre_distance), q_now)
+        q_pre = planner.solve_ik(lifted(X_WG, above), q_now)
         if q_pre is None:
             return "no IK for the pre-place"
         with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
@@ -519,7 +522,7 @@ class Trial:
         from f3rm_drake.scenes.shapes import gripper_pose  # pure numpy helper (owner A)
 
         X = gripper_pose([0, 0, -1], [1, 0, 0], BIN_CENTER + [0, 0, BIN_SIZE[2] + 0.15])
-        return self.carry(RigidTransform(X), held, pre_distance=0.0)
+        return self.carry(RigidTransform(X), held, above=0.0)
 
     def recording_html(self) -> str | None:
         """Self-contained Meshcat HTML of the last station (None without a meshcat)."""
@@ -529,20 +532,28 @@ class Trial:
 
 def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
                   target: str | None = None, config: ExecutionConfig | None = None,
-                  meshcat: Meshcat | None = None, place_grasp=None) -> TrialOutcome:
+                  meshcat: Meshcat | None = None, place_grasp=None,
+                  html: str | Path | None = None) -> TrialOutcome:
     """Runs one trial: ranked ``grasps`` (4x4 X_WG each) for ``task`` in a scan or
     scene directory. The target defaults to the scene's "target" object; for
-    ``cup_on_rack`` the grasps are place poses and the cup is first picked with
-    ``place_grasp`` (default: its ground-truth ``cup_grasp``)."""
+    ``cup_on_rack`` the grasps are place poses, the cup (the object with a
+    ``cup_grasp``) is first picked with ``place_grasp`` (default: its first
+    ground-truth ``cup_grasp``) and must end up on the rack. ``html``: write the
+    Meshcat recording of the trial there (a self-contained page)."""
+    if html is not None and meshcat is None:
+        meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
     scene = scene if isinstance(scene, TrialScene) else TrialScene.from_directory(scene)
-    target = target or scene.target()
+    target = target or scene.target(task)
     trial = Trial(scene, config, meshcat)
     if task in PLACE_TASKS:
-        cup = scene.object(target)
+        objects = scene.ground_truth["objects"]
+        cup = next(o for o in objects if "cup_grasp" in o.get("task_poses", {}))
         grasp_pose = place_grasp if place_grasp is not None else cup["task_poses"]["cup_grasp"][0]
-        rack = next((o["name"] for o in scene.ground_truth["objects"] if o["category"] == "rack"), None)
-        outcome = trial.place(grasps, grasp_pose, task, target, rack)
+        rack = next((o["name"] for o in objects if "rack" in o["category"]), None)
+        outcome = trial.place(grasps, grasp_pose, task, cup["name"], rack)
     else:
         outcome = trial.grasp(grasps, task, target)
     trial.finish_station()
+    if html is not None and trial.recordings:
+        atomic_write_bytes(html, trial.recordings[-1].encode())
     return outcome

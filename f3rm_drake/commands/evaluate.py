@@ -1,0 +1,74 @@
+"""The paper's experiments in simulation: few-shot (Table 1) and language (Table 2)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "run the few-shot or language evaluation (resumable; tables beside the paper's numbers)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--protocol", choices=("fewshot", "language"), required=True)
+    parser.add_argument("--teacher", action="append", required=True,
+                        help="teacher name (repeat for several rows), e.g. sim-oracle, density, rgb")
+    parser.add_argument("--scenes", type=int, default=10,
+                        help="test scenes per task (fewshot) or language scenes (default: %(default)s)")
+    parser.add_argument("--tasks", nargs="*", default=None, help="few-shot tasks (default: all five)")
+    parser.add_argument("--queries-per-scene", type=int, default=5, help="language queries per scene")
+    parser.add_argument("--out", type=Path, required=True, help="evaluation directory (reused to resume)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    parser.add_argument("--field", default="fusion", choices=("fusion", "nerf"))
+    parser.add_argument("--views", type=int, default=24)
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--height", type=int, default=180)
+    parser.add_argument("--device", default="cpu")
+
+
+def teacher_unavailable(name: str, protocol: str, device: str = "cpu") -> str | None:
+    """Why ``name`` cannot run here (missing weights, no text side), or None."""
+    from f3rm_drake.teachers import MissingWeightsError, get_spec, get_teacher
+
+    spec = get_spec(name)
+    if protocol == "language" and not spec.has_text:
+        return "no text encoder (language queries need one)"
+    if spec.kind == "image":
+        try:
+            get_teacher(name, device=device)
+        except MissingWeightsError as e:
+            return f"weights missing: {str(e).splitlines()[0]}"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    from f3rm_drake.evaluation.harness import run_sweep, write_tables
+    from f3rm_drake.evaluation.protocols import fewshot_trials, language_sessions
+    from f3rm_drake.scenes import TASK_FAMILIES
+    from f3rm_drake.systems.pipeline import PipelineConfig
+
+    skipped, specs = {}, []
+    for teacher in args.teacher:
+        why = teacher_unavailable(teacher, args.protocol, args.device)
+        if why:
+            skipped[teacher] = f"skipped: {why}"
+            print(f"[eval] skipping teacher {teacher}: {why}")
+            continue
+        if args.protocol == "fewshot":
+            specs += fewshot_trials(teacher, args.scenes, tuple(args.tasks or TASK_FAMILIES))
+        else:
+            specs += [{**s, "queries_per_scene": args.queries_per_scene}
+                      for s in language_sessions(teacher, args.scenes)]
+    configs = {}
+    for spec in specs:  # one pipeline config per teacher
+        configs.setdefault(spec["teacher"], PipelineConfig(
+            teacher=spec["teacher"], field=args.field, views=args.views, width=args.width,
+            height=args.height, device=args.device))
+    for teacher, config in configs.items():
+        mine = [s for s in specs if s["teacher"] == teacher]
+        new = run_sweep(mine, args.out, config, workers=args.workers)
+        errors = [r for r in new if r.get("status") == "error"]
+        print(f"[eval] {teacher}: ran {len(new)} of {len(mine)} trials ({len(mine) - len(new)} already done)"
+              + (f", {len(errors)} errors (retried on the next run): {errors[0]['error']}" if errors else ""))
+    print(write_tables(args.out, args.protocol, skipped))
+    print(f"records: {args.out / 'trials' / args.protocol}; tables: {args.out / (args.protocol + '.md')}, .csv")
+    return 0

@@ -1,0 +1,216 @@
+"""Runs trial specs (``protocols``) in worker processes, resumably, and writes the tables.
+
+Layout of an evaluation directory::
+
+    <out>/scenes/<scene>/          generated scenes (fixed by family, seed, role, distractors)
+    <out>/scans/<scene>/           scans, their feature caches and fields (shared by teachers)
+    <out>/trials/<spec id>.json    one record per trial (language: per scene session), atomic
+    <out>/<protocol>.md, .csv      the paper-style table, rebuilt from the records
+
+A spec whose record says ``"status": "done"`` is never run again, so an
+interrupted sweep continues where it stopped; a trial that raised is
+recorded with ``"status": "error"`` and retried on the next run.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+import time
+import traceback
+from pathlib import Path
+from typing import Callable
+
+from tqdm import tqdm
+
+from f3rm_drake.evaluation import tables
+from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, language_queries, scene_name
+from f3rm_drake.io import atomic_write_bytes, atomic_write_json, read_json
+
+RECORD_FORMAT = "f3rm-drake-trial"
+RECORD_VERSION = 1
+
+TrialFn = Callable[[dict, Path, object], dict]
+
+
+def record_path(out: Path, spec: dict) -> Path:
+    return Path(out) / "trials" / f"{spec['id']}.json"
+
+
+def is_done(out: Path, spec: dict) -> bool:
+    path = record_path(out, spec)
+    if not path.is_file():
+        return False
+    try:
+        return read_json(path).get("status") == "done"
+    except ValueError:  # a torn file cannot happen (atomic writes) but is simply redone
+        return False
+
+
+def ensure_scene(spec: dict, out: Path) -> Path:
+    """The generated scene of a scene spec under ``<out>/scenes`` (made once)."""
+    from f3rm_drake.scenes import generate_scene
+
+    path = Path(out) / "scenes" / scene_name(spec)
+    if not (path / "scene.json").is_file():
+        generate_scene(spec["family"], seed=spec["seed"], num_distractors=spec["num_distractors"],
+                       role=spec["role"], out_dir=path)
+    return path
+
+
+def ensure_scan(spec: dict, out: Path, config, times):
+    """Scene, scan and field of a scene spec (each made once); returns (scan dir, field)."""
+    from f3rm_drake.systems.pipeline import learn_field, scan_scene
+
+    scene = ensure_scene(spec, out)
+    scan = scan_scene(scene, Path(out) / "scans" / scene_name(spec), config, times)
+    return scan, learn_field(scan, config, times)
+
+
+def _base_record(spec: dict, config) -> dict:
+    return {"format": RECORD_FORMAT, "version": RECORD_VERSION, "status": "done", **spec,
+            "pipeline": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else {}}
+
+
+def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
+    """Scan + field of the test scene, task from the two demo scenes, infer, execute."""
+    from f3rm_drake.systems.pipeline import StageTimes, demo_task, execute, infer_demo_grasps
+
+    times = StageTimes()
+    scan, field = ensure_scan(spec["scene"], out, config, times)
+    demo_scans = [ensure_scan(d, out, config, times)[0] for d in spec["demo_scenes"]]
+    task = demo_task(spec["task"], demo_scans, config, times)
+    result = infer_demo_grasps(field, task, config, times)
+    outcome = execute(scan, result, spec["task"], config, times)
+    return {**_base_record(spec, config), "success": outcome.success, "reason": outcome.reason,
+            "target": outcome.target, "num_candidates": len(result.grasps), "inference_reason": result.reason,
+            "outcome": outcome.to_json(), "stage_seconds": dict(times)}
+
+
+def run_language_session(spec: dict, out: Path, config) -> dict:
+    """One scene, its generated queries in a row (no rescanning); each grasped object goes to the bin."""
+    from f3rm_drake.systems.execution import BIN_CENTER, BIN_SIZE, Trial, TrialScene
+    from f3rm_drake.systems.pipeline import StageTimes, demo_task, infer_text_grasps
+    from f3rm_drake.teachers import get_text_encoder
+
+    import numpy as np
+
+    times = StageTimes()
+    scan, field = ensure_scan(spec["scene"], out, config, times)
+    tasks = [demo_task(t, [ensure_scan(d, out, config, times)[0] for d in spec["demo_scenes"][t]], config, times)
+             for t in LANGUAGE_TASKS]
+    scene = TrialScene.from_directory(scan)
+    queries = language_queries(scene.ground_truth, spec.get("queries_per_scene", 5), spec["scene"]["seed"])
+    encoder = get_text_encoder(config.teacher, device=config.device)
+    trial = Trial(scene, config.execution)
+    results = []
+    for q in queries:
+        result = infer_text_grasps(field, tasks, q["query"], config, times, encoder)
+        outcome = trial.grasp([g["X_WG"] for g in result.grasps], "language", q["target"])
+        times.add("planning", outcome.timings.get("planning", 0.0))
+        times.add("execution", outcome.timings.get("execution", 0.0))
+        in_bin = False
+        if outcome.held_objects:
+            trial.drop_in_bin(outcome.held_objects)
+            trial.station.advance_to(trial.station.time() + 1.0)
+            p = trial.object_poses()[q["target"]].translation()
+            in_bin = bool(np.all(np.abs(p[:2] - BIN_CENTER[:2]) < 0.5 * BIN_SIZE[:2]))
+        trial.finish_station()
+        success = outcome.success and in_bin
+        reason = outcome.reason if not outcome.success else ("success" if in_bin else "slipped")
+        results.append({**q, "teacher": spec["teacher"], "success": success, "reason": reason,
+                        "retrieved_task": result.task, "num_candidates": len(result.grasps),
+                        "inference_reason": result.reason, "in_bin": in_bin, "outcome": outcome.to_json()})
+    return {**_base_record(spec, config), "queries": results, "stage_seconds": dict(times),
+            "success": sum(r["success"] for r in results), "reason": f"{len(results)} queries"}
+
+
+def run_trial(spec: dict, out: Path, config) -> dict:
+    """Dispatches on the spec's protocol."""
+    fn = {"fewshot": run_fewshot_trial, "language": run_language_session}[spec["protocol"]]
+    return fn(spec, Path(out), config)
+
+
+def _run_safely(trial_fn: TrialFn, spec: dict, out: Path, config) -> dict:
+    t0 = time.perf_counter()
+    try:
+        record = trial_fn(spec, out, config)
+    except Exception as e:  # recorded and retried on the next run
+        record = {"format": RECORD_FORMAT, "version": RECORD_VERSION, **spec, "status": "error",
+                  "success": False, "reason": "error", "error": f"{type(e).__name__}: {e}",
+                  "traceback": traceback.format_exc()}
+    record["wall_seconds"] = time.perf_counter() - t0
+    return record
+
+
+def prepare_shared_scans(specs: list[dict], out: Path, config) -> None:
+    """Scans and fields of the demo scenes, made once up front (workers then only read them)."""
+    from f3rm_drake.systems.pipeline import StageTimes
+
+    demos = {}
+    for spec in specs:
+        d = spec["demo_scenes"]
+        for s in (d if isinstance(d, list) else [x for v in d.values() for x in v]):
+            demos[scene_name(s)] = s
+    for s in tqdm(list(demos.values()), desc="demo scenes", disable=not demos):
+        ensure_scan(s, out, config, StageTimes())
+
+
+def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, trial_fn: TrialFn = run_trial,
+              prepare: bool = True, progress: bool = True) -> list[dict]:
+    """Runs every spec without a finished record (``workers`` spawn processes when > 1),
+    writes each record atomically as it finishes, then the tables. Returns the new records."""
+    out = Path(out)
+    pending = [s for s in specs if not is_done(out, s)]
+    if prepare and pending:
+        prepare_shared_scans(pending, out, config)
+    new = []
+    bar = tqdm(total=len(pending), desc="trials", disable=not progress)
+    if workers <= 1:
+        for spec in pending:
+            record = _run_safely(trial_fn, spec, out, config)
+            atomic_write_json(record_path(out, spec), record)
+            new.append(record)
+            bar.update()
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_run_safely, trial_fn, s, out, config): s for s in pending}
+            for future in concurrent.futures.as_completed(futures):
+                record = future.result()
+                atomic_write_json(record_path(out, futures[future]), record)
+                new.append(record)
+                bar.update()
+    bar.close()
+    return new
+
+
+def load_records(out: str | Path, protocol: str) -> list[dict]:
+    """Finished per-trial records of a protocol (language sessions flattened to queries)."""
+    records = []
+    for path in sorted((Path(out) / "trials" / protocol).rglob("*.json")):
+        r = read_json(path, "trial record")
+        if r.get("status") != "done":
+            continue
+        records += r["queries"] if protocol == "language" else [r]
+    return records
+
+
+def write_tables(out: str | Path, protocol: str, skipped: dict[str, str] | None = None) -> str:
+    """Writes ``<out>/<protocol>.md`` and ``.csv`` from the records; returns the Markdown."""
+    out = Path(out)
+    records = load_records(out, protocol)
+    if protocol == "fewshot":
+        rows = tables.fewshot_rows(records, skipped)
+        title = "Few-shot grasping and placing (paper Table 1): successes / trials, ours beside the paper's"
+    else:
+        rows = tables.language_rows(records)
+        title = "Language-guided manipulation (paper Table 2): successes / queries, ours beside the paper's"
+    md = tables.to_markdown(rows, title)
+    breakdown = tables.failure_breakdown(records)
+    if breakdown:
+        md += "\n" + tables.to_markdown(breakdown, "Outcomes by reason")
+    atomic_write_bytes(out / f"{protocol}.md", md.encode())
+    atomic_write_bytes(out / f"{protocol}.csv", tables.to_csv(rows).encode())
+    return md

@@ -1,0 +1,142 @@
+"""The whole pipeline, stage by stage: scene -> scan -> teacher features ->
+feature field -> task from demos -> grasp inference -> execution.
+
+Each stage reuses what is already on disk (a scan directory, its feature
+cache, a field scene directory), so an evaluation sweep scans and learns
+each scene once and a rerun continues where it stopped. ``StageTimes``
+collects the wall time of every stage (scan, teacher, field, inference,
+planning, execution).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from f3rm_drake.systems.execution import ExecutionConfig, TrialOutcome, execute_grasp
+
+#: Stages timed by ``StageTimes`` (and reported by the trial benchmark).
+STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")
+
+
+@dataclasses.dataclass
+class PipelineConfig:
+    """Sizes of every stage (defaults: small enough for a 2-core CPU)."""
+
+    teacher: str = "sim-oracle"
+    field: str = "fusion"
+    views: int = 24
+    width: int = 320
+    height: int = 180
+    field_steps: int | None = 30
+    #: Overrides of ``fields.fusion.FusionConfig`` (fusion field only).
+    fusion: dict = dataclasses.field(default_factory=lambda: {"rays_per_batch": 1024,
+                                                              "color_rays_per_view": 1024})
+    device: str = "cpu"
+    #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
+    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 512, "min_poses": 128})
+    language: dict = dataclasses.field(default_factory=lambda: {"steps": 100, "max_poses": 256,
+                                                                "min_poses": 64})
+    execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
+    progress: bool = False
+
+
+class StageTimes(dict):
+    """Wall seconds per stage (sums over calls)."""
+
+    def add(self, stage: str, seconds: float) -> None:
+        self[stage] = self.get(stage, 0.0) + float(seconds)
+
+    def timer(self, stage: str):
+        times = self
+
+        class _Timer:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                times.add(stage, time.perf_counter() - self.t0)
+        return _Timer()
+
+
+def scan_scene(scene_dir: str | Path, out: str | Path, config: PipelineConfig, times: StageTimes) -> Path:
+    """Scans ``scene_dir`` into ``out`` unless a scan is already there."""
+    from f3rm_drake.systems.scan import run_scan
+
+    out = Path(out)
+    if not (out / "transforms.json").is_file():
+        with times.timer("scan"):
+            run_scan(scene_dir, out, views=config.views, width=config.width, height=config.height,
+                     overwrite=out.exists(), progress=config.progress)
+    return out
+
+
+def learn_field(scan_dir: str | Path, config: PipelineConfig, times: StageTimes):
+    """The teacher's feature cache and the field for a scan (trained once, then loaded)."""
+    from f3rm_drake.fields import load_field, train_field
+    from f3rm_drake.teachers import extract_features, get_spec
+
+    scan_dir = Path(scan_dir)
+    field_dir = scan_dir / "fields" / f"{config.teacher}_{config.field}"
+    if (field_dir / "config.json").is_file():
+        return load_field(field_dir, device=config.device)
+    if get_spec(config.teacher).kind != "field":
+        with times.timer("teacher"):
+            extract_features(scan_dir, config.teacher, progress=config.progress, device=config.device)
+    field_config = None
+    if config.field == "fusion":
+        from f3rm_drake.fields.fusion import FusionConfig
+
+        field_config = FusionConfig(**config.fusion)
+    with times.timer("field"):
+        return train_field(scan_dir, config.teacher, field=config.field, steps=config.field_steps,
+                           device=config.device, out=field_dir, config=field_config,
+                           progress=config.progress, evaluate=False)
+
+
+def demo_task(task: str, demo_scans: Sequence[Path], config: PipelineConfig, times: StageTimes):
+    """The task embedding from the ground-truth demos of ``demo_scans`` (one per scan)."""
+    from f3rm_drake.grasping import make_demos_from_ground_truth, make_task
+
+    demos, fields = [], {}
+    for scan in demo_scans:
+        fields[str(scan)] = learn_field(scan, config, times)
+        demos += make_demos_from_ground_truth(scan, task)[:1]
+    with times.timer("inference"):
+        return make_task(task, demos, fields)
+
+
+def infer_demo_grasps(field, task, config: PipelineConfig, times: StageTimes):
+    """Ranked poses matching the task's demos (``grasping.infer_poses``)."""
+    from f3rm_drake.grasping import InferenceConfig, infer_poses
+
+    with times.timer("inference"):
+        return infer_poses(field, task, InferenceConfig(device=config.device, **config.inference))
+
+
+def infer_text_grasps(field, tasks, query: str, config: PipelineConfig, times: StageTimes,
+                      text_encoder=None):
+    """Ranked poses for a text query (``grasping.infer_language``)."""
+    from f3rm_drake.grasping import InferenceConfig, infer_language
+    from f3rm_drake.teachers import get_text_encoder
+
+    with times.timer("inference"):
+        encoder = text_encoder or get_text_encoder(config.teacher, device=config.device)
+        return infer_language(field, tasks, query, encoder,
+                              InferenceConfig.language(device=config.device, **config.language))
+
+
+def execute(scan_dir: Path, result, task: str, config: PipelineConfig, times: StageTimes,
+            target: str | None = None, meshcat=None) -> TrialOutcome:
+    """Executes a ``GraspResult`` in the scan's scene; planning / execution times go to ``times``."""
+    grasps = [np.asarray(g["X_WG"]) for g in result.grasps]
+    outcome = execute_grasp(scan_dir, grasps, task, target=target, config=config.execution, meshcat=meshcat)
+    if not grasps and result.reason:
+        outcome.skipped.append({"index": None, "reason": result.reason})
+    times.add("planning", outcome.timings.get("planning", 0.0))
+    times.add("execution", outcome.timings.get("execution", 0.0) + outcome.timings.get("place", 0.0))
+    return outcome
