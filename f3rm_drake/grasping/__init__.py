@@ -9,6 +9,7 @@ Public API: :class:`Demo` (+ ``load_demos``, ``save_demos``,
 from f3rm_drake.grasping.demos import Demo, load_demos, make_demos_from_ground_truth, save_demos
 from f3rm_drake.grasping.inference import (
     GraspResult,
+    collision_free_mask,
     InferenceConfig,
     infer_language,
     infer_poses,
@@ -17,6 +18,6 @@ from f3rm_drake.grasping.inference import (
 from f3rm_drake.grasping.task import Task, load_tasks, make_task
 
 __all__ = [
-    "Demo", "GraspResult", "InferenceConfig", "Task", "infer_language", "infer_poses", "load_demos",
+    "Demo", "GraspResult", "collision_free_mask", "InferenceConfig", "Task", "infer_language", "infer_poses", "load_demos",
     "load_tasks", "make_demos_from_ground_truth", "make_task", "retrieve_task", "save_demos",
 ]

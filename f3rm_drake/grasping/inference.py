@@ -32,6 +32,7 @@ from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
 from f3rm_drake.grasping.gripper import hand_collision_points
 from f3rm_drake.grasping.poses import pose_to_json, so3_exp, uniform_rotations
 from f3rm_drake.grasping.task import DEFAULT_VOXEL_SIZE, Task, alpha_from_density, field_device
+from f3rm_drake.grasping.voxels import FeatureCache, orthonormal_basis
 from f3rm_drake.io import atomic_write_json, read_json
 
 GRASPS_FORMAT = "f3rm-drake-grasps"
@@ -49,6 +50,10 @@ class InferenceConfig:
 
     ``max_poses`` and ``min_poses`` size the optimisation to a 2-core CPU; on a
     GPU the public code's 2048 minimum is affordable (``min_poses=2048``).
+    ``feature_cache``: optimise against f_alpha cached at the voxels and
+    projected on the task's subspace (see ``grasping.voxels``); the final
+    ranking always uses exact field queries. ``False`` queries the field at
+    every step.
     """
 
     voxel_size: float = DEFAULT_VOXEL_SIZE
@@ -56,18 +61,22 @@ class InferenceConfig:
     alpha_free: float = 0.1
     similarity_keep_fraction: float = 0.2
     rotations_per_voxel: int = 8
-    max_poses: int = 1024
+    max_poses: int = 512
     steps: int = 50
     lr: float = 5e-3
     prune_after: int = 10
     keep_fraction: float = 0.975
-    min_poses: int = 256
+    min_poses: int = 128
     collision_alpha: float = 0.2
     collision_max_points: int = 10
     collision_include_fingers: bool = True
     use_hand_meshes: bool = True
     num_results: int = 100
-    chunk_points: int = 1 << 17
+    chunk_points: int = 1 << 16
+    feature_cache: bool = True
+    cache_alpha: float = 0.01
+    subspace_dim: int = 48
+    scene_pca_dim: int = 4
     seed: int = 0
     device: str | None = None
     dtype: str = "float32"
@@ -78,7 +87,7 @@ class InferenceConfig:
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
         """The paper's language-guided defaults: 200 Adam steps at lr 2e-3."""
-        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 512, "min_poses": 128, **overrides})
+        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 256, "min_poses": 64, **overrides})
 
 
 @dataclasses.dataclass
@@ -142,6 +151,7 @@ class _Pipeline:
         self.dtype = getattr(torch, config.dtype)
         self.timings: dict[str, float] = {}
         self.counts: dict[str, int] = {}
+        self.cache: FeatureCache | None = None
         self._t = time.perf_counter()
 
     def lap(self, stage: str) -> None:
@@ -156,25 +166,53 @@ class _Pipeline:
 
     @torch.no_grad()
     def occupied_voxels(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Workspace voxel centres with alpha >= alpha_free, and their f_alpha."""
-        lo, hi = (torch.as_tensor(b, dtype=self.dtype) for b in self.cfg.workspace)
+        """Workspace voxel centres with alpha >= alpha_free, and their f_alpha (also kept for the cache)."""
+        cfg, h = self.cfg, self.cfg.voxel_size
+        lo, hi = (torch.as_tensor(b, dtype=self.dtype) for b in cfg.workspace)
         b = self.field.bounds.detach().cpu().to(self.dtype)
         lo, hi = torch.maximum(lo, b[0]), torch.minimum(hi, b[1])
-        h = self.cfg.voxel_size
         axes = [torch.arange(float(lo[i]) + h / 2, float(hi[i]), h, dtype=self.dtype) for i in range(3)]
+        self.grid_origin, self.grid_shape = torch.stack([a[0] for a in axes]), [len(a) for a in axes]
         grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         self.counts["voxels"] = len(grid)
-        kept = []
-        for i in range(0, len(grid), self.cfg.chunk_points):
-            x = grid[i:i + self.cfg.chunk_points].to(self.device)
-            a = alpha_from_density(self.field.density(x).to(self.dtype), h)
-            kept.append(x[a >= self.cfg.alpha_free])
-        voxels = torch.cat(kept) if kept else grid[:0].to(self.device)
-        self.counts["occupied_voxels"] = len(voxels)
-        feats = torch.cat([self.alpha_features(voxels[i:i + self.cfg.chunk_points])
-                           for i in range(0, len(voxels), self.cfg.chunk_points)]) if len(voxels) else \
+        keep_alpha = min(cfg.cache_alpha, cfg.alpha_free) if cfg.feature_cache else cfg.alpha_free
+        ids, alphas = [], []
+        for i in range(0, len(grid), cfg.chunk_points):
+            a = alpha_from_density(self.field.density(grid[i:i + cfg.chunk_points].to(self.device)).to(self.dtype), h)
+            sel = torch.nonzero(a >= keep_alpha)[:, 0]
+            ids.append(i + sel)
+            alphas.append(a[sel])
+        self.cache_ids, alphas = torch.cat(ids), torch.cat(alphas)
+        x = grid.to(self.device)[self.cache_ids]
+        self.cache_fa = torch.cat([self.alpha_features(x[i:i + cfg.chunk_points])
+                                   for i in range(0, len(x), cfg.chunk_points)]) if len(x) else \
             torch.zeros(0, self.field.feature_dim, dtype=self.dtype, device=self.device)
-        return voxels, feats
+        occupied = alphas >= cfg.alpha_free
+        self.counts["occupied_voxels"] = int(occupied.sum())
+        return x[occupied], self.cache_fa[occupied]
+
+    def build_cache(self, vectors: torch.Tensor) -> torch.Tensor | None:
+        """Caches f_alpha on a basis spanning ``vectors`` (rows) and the scene's main directions; returns it."""
+        cfg = self.cfg
+        self.cache = None
+        if not cfg.feature_cache:
+            return None
+        V = orthonormal_basis(vectors, cfg.subspace_dim)
+        if cfg.scene_pca_dim and len(self.cache_fa):
+            rest = self.cache_fa - (self.cache_fa @ V) @ V.T
+            _, vecs = torch.linalg.eigh((rest.T @ rest).double())
+            V = torch.linalg.qr(torch.cat([V, vecs[:, -cfg.scene_pca_dim:].to(V.dtype)], 1))[0]
+        self.cache = FeatureCache(self.grid_origin.to(self.device), cfg.voxel_size, self.grid_shape,
+                                  self.cache_ids, self.cache_fa, V)
+        self.counts["cache_voxels"], self.counts["cache_dim"] = len(self.cache_ids), V.shape[1]
+        return V
+
+    def sample(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(f_alpha, residual energy) at ``x``: from the cache when built, else exact with residual 0."""
+        if self.cache is not None:
+            return self.cache(x)
+        fa = self.alpha_features(x)
+        return fa, torch.zeros_like(fa[:, 0])
 
     def evaluate(self, t: torch.Tensor, R0: torch.Tensor, omega: torch.Tensor, query_points: torch.Tensor,
                  cost_fn: CostFn, backward: bool) -> torch.Tensor:
@@ -185,8 +223,8 @@ class _Pipeline:
             with torch.set_grad_enabled(backward):
                 R = R0[i:i + per_chunk] @ so3_exp(omega[i:i + per_chunk])
                 x = query_points @ R.transpose(1, 2) + t[i:i + per_chunk, None]
-                fa = self.alpha_features(x.reshape(-1, 3)).reshape(len(R), len(query_points), -1)
-                c = cost_fn(fa)
+                fa, res = self.sample(x.reshape(-1, 3))
+                c = cost_fn(fa.reshape(len(R), len(query_points), -1), res.reshape(len(R), -1))
                 if backward:
                     c.sum().backward()
             costs.append(c.detach())
@@ -204,7 +242,7 @@ class _Pipeline:
         return t[keep], R0[keep], cost[keep]
 
     def optimise(self, t: torch.Tensor, R0: torch.Tensor, query_points: torch.Tensor, cost_fn: CostFn):
-        """Adam on (t, omega) with pruning; returns the final (t, R, cost) sorted by cost."""
+        """Adam on (t, omega) with pruning; returns the final (t, R)."""
         cfg = self.cfg
         t = t.clone().requires_grad_(True)
         omega = torch.zeros_like(t, requires_grad=True)
@@ -227,11 +265,15 @@ class _Pipeline:
                 R0 = R0[keep]
                 m, v = [x[keep] for x in m], [x[keep] for x in v]
         self.counts["optimised_poses"] = len(t)
-        with torch.no_grad():
-            cost = self.evaluate(t, R0, omega, query_points, cost_fn, backward=False)
-            R = R0 @ so3_exp(omega)
+        return t.detach(), R0 @ so3_exp(omega.detach())
+
+    @torch.no_grad()
+    def rank(self, t: torch.Tensor, R: torch.Tensor, query_points: torch.Tensor, exact_cost: CostFn):
+        """Final (t, R, cost) sorted by the cost from exact field queries."""
+        self.cache = None
+        cost = self.evaluate(t, R, torch.zeros_like(t), query_points, exact_cost, backward=False)
         order = torch.argsort(cost, stable=True)
-        return t.detach()[order], R[order], cost[order]
+        return t[order], R[order], cost[order]
 
     @torch.no_grad()
     def collision_free(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -257,13 +299,36 @@ class _Pipeline:
         return idx
 
 
-def _pose_cost(Z: torch.Tensor) -> CostFn:
-    """J_pose(fa) = -cos(z_T, Z_M) with z_T the flattened (N_q, D) alpha-weighted features."""
-    Z_norm = Z.norm()
+def collision_free_mask(field: FeatureField, X_WG: np.ndarray, config: InferenceConfig | None = None) -> np.ndarray:
+    """(P,) True where the voxelised open hand at pose X_WG[i] has fewer than
+    ``collision_max_points`` points with alpha >= ``collision_alpha``."""
+    cfg = dataclasses.replace(config or InferenceConfig(), num_results=len(X_WG))
+    pipe = _Pipeline(field, cfg)
+    X = torch.as_tensor(np.asarray(X_WG), device=pipe.device, dtype=pipe.dtype)
+    mask = np.zeros(len(X), dtype=bool)
+    mask[pipe.collision_free(X[:, :3, 3], X[:, :3, :3]).cpu().numpy()] = True
+    return mask
 
-    def cost(fa: torch.Tensor) -> torch.Tensor:
-        dot = (fa * Z).sum((1, 2))
-        return -dot / (fa.flatten(1).norm(dim=1) * Z_norm + 1e-8)
+
+def _pose_cost(Z: torch.Tensor, V: torch.Tensor | None) -> CostFn:
+    """J_pose = -cos(z_T, Z_M), z_T the flattened (N_q, D) f_alpha (given in the basis ``V`` when not None)."""
+    Z_norm = Z.norm()
+    Zs = Z if V is None else Z @ V
+
+    def cost(fa: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        norm = ((fa * fa).sum((1, 2)) + residual.sum(1)).clamp_min(1e-12).sqrt()
+        return -(fa * Zs).sum((1, 2)) / (norm * Z_norm + 1e-8)
+    return cost
+
+
+def _lang_cost(Z: torch.Tensor, q: torch.Tensor, V: torch.Tensor | None, s_min, s_range) -> CostFn:
+    """J_lang = C_q * J_pose; C_q = 1 + cos(q, mean f_alpha) min-max normalised over the kept voxels, >= 0."""
+    pose_cost = _pose_cost(Z, V)
+    qs = q if V is None else q @ V
+
+    def cost(fa: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        c_q = torch.nn.functional.cosine_similarity(fa.mean(1), qs[None], dim=1)
+        return (1 + (c_q - s_min) / s_range).clamp_min(0) * pose_cost(fa, residual)
     return cost
 
 
@@ -316,10 +381,11 @@ def infer_poses(field: FeatureField, task: Task, config: InferenceConfig | None 
     voxels = voxels[torch.argsort(sim, descending=True, stable=True)[:k]]
     pipe.counts["similar_voxels"] = len(voxels)
     pipe.lap("voxel_filter")
-    cost_fn = _pose_cost(Z)
+    cost_fn = _pose_cost(Z, pipe.build_cache(Z))
     t, R0, _ = pipe.propose(voxels, qp, cost_fn)
     pipe.lap("proposals")
-    t, R, cost = pipe.optimise(t, R0, qp, cost_fn)
+    t, R = pipe.optimise(t, R0, qp, cost_fn)
+    t, R, cost = pipe.rank(t, R, qp, _pose_cost(Z, None))
     pipe.lap("optimisation")
     return _finish(pipe, result, t, R, cost)
 
@@ -385,17 +451,12 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
         return _close(pipe, result)
     Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
     qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
-    pose_cost = _pose_cost(Z)
     s_min, s_range = s_q.min(), (s_q.max() - s_q.min()).clamp_min(1e-6)
-
-    def lang_cost(fa: torch.Tensor) -> torch.Tensor:
-        # C_q: cosine of q with the mean alpha-weighted query-point feature, min-max normalised over the
-        # kept voxels, as a multiplier 1 + [0, 1] (clamped >= 0 so the sign of J_pose is kept).
-        c_q = torch.nn.functional.cosine_similarity(fa.mean(1), q[None], dim=1)
-        return (1 + (c_q - s_min) / s_range).clamp_min(0) * pose_cost(fa)
-
+    V = pipe.build_cache(torch.cat([Z, q[None]]))
+    lang_cost = _lang_cost(Z, q, V, s_min, s_range)
     t, R0, _ = pipe.propose(voxels, qp, lang_cost)
     pipe.lap("proposals")
-    t, R, cost = pipe.optimise(t, R0, qp, lang_cost)
+    t, R = pipe.optimise(t, R0, qp, lang_cost)
+    t, R, cost = pipe.rank(t, R, qp, _lang_cost(Z, q, None, s_min, s_range))
     pipe.lap("optimisation")
     return _finish(pipe, result, t, R, cost)

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from f3rm_drake.fields.base import FeatureField
+from f3rm_drake.grasping.voxels import interpolate, trilinear_corners
 
 
 class _QueryOnlyField(FeatureField):
@@ -108,42 +109,24 @@ class DenseGridField(_QueryOnlyField):
                    torch.cat(feat).reshape(*shape, -1), bounds, field.teacher, storage_dtype)
 
     def _corners(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, 8) row indices and trilinear weights (0 outside the bounds); weights carry the gradient."""
-        n = self.shape.to(x.device)
-        u = (x - self.bounds[0]) / (self.bounds[1] - self.bounds[0]) * (n - 1)
-        inside = ((u >= 0) & (u <= n - 1)).all(-1, keepdim=True)
-        u = torch.minimum(u.clamp_min(0), (n - 1).to(u.dtype))
-        i0 = torch.minimum(u.detach().floor().long(), n - 2)
-        w1 = u - i0
-        idx, wts = [], []
-        for c in range(8):
-            bits = torch.tensor([(c >> 2) & 1, (c >> 1) & 1, c & 1], device=x.device)
-            i = i0 + bits
-            idx.append((i[:, 0] * n[1] + i[:, 1]) * n[2] + i[:, 2])
-            wts.append(torch.where(bits.bool(), w1, 1 - w1).prod(-1))
-        return torch.stack(idx, 1), torch.stack(wts, 1) * inside
-
-    def _interp(self, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        out = 0
-        for c in range(idx.shape[1]):  # one corner at a time keeps the peak at a few (N, C) tensors
-            out = out + w[:, c:c + 1] * table[idx[:, c]].to(w.dtype)
-        return out
+        spacing = (self.bounds[1] - self.bounds[0]) / (self.shape - 1)
+        return trilinear_corners(x, self.bounds[0], spacing, self.shape)
 
     def density(self, x):
         idx, w = self._corners(x)
-        return self._interp(self.table[:, :1], idx, w)[:, 0]
+        return interpolate(self.table[:, :1], idx, w)[:, 0]
 
     def color(self, x):
         idx, w = self._corners(x)
-        return self._interp(self.table[:, 1:], idx, w)
+        return interpolate(self.table[:, 1:], idx, w)
 
     def feature(self, x):
         idx, w = self._corners(x)
-        return self._interp(self.feature_table, idx, w)
+        return interpolate(self.feature_table, idx, w)
 
     def density_and_feature(self, x):
         idx, w = self._corners(x)
-        return self._interp(self.table[:, :1], idx, w)[:, 0], self._interp(self.feature_table, idx, w)
+        return interpolate(self.table[:, :1], idx, w)[:, 0], interpolate(self.feature_table, idx, w)
 
 
 def random_unit_features(n: int, dim: int, seed: int) -> np.ndarray:

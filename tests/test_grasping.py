@@ -1,0 +1,212 @@
+"""Grasp/place inference on synthetic fields with known answers (issue 5)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from f3rm_drake.grasping import (
+    Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
+    make_demos_from_ground_truth, make_task, retrieve_task, save_demos,
+)
+from f3rm_drake.grasping.gripper import hand_collision_points, hand_meshes
+from f3rm_drake.grasping.poses import rotation_angle_deg
+from f3rm_drake.grasping.synthetic import BlobField, mug_blobs, mug_handle_grasp, random_unit_features
+
+WS = ((0.2, -0.2, 0.005), (0.6, 0.2, 0.2))
+DIM = 32
+BODY, HANDLE, OTHER = random_unit_features(3, DIM, seed=0)
+
+
+def X_z(angle: float, p) -> np.ndarray:
+    X = np.eye(4)
+    c, s = np.cos(angle), np.sin(angle)
+    X[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    X[:3, 3] = p
+    return X
+
+
+def mug_field(*X_WOs, extra=None, teacher="synthetic") -> BlobField:
+    parts = [mug_blobs(X, BODY, HANDLE) for X in X_WOs] + ([extra] if extra else [])
+    return BlobField(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                     np.concatenate([p[2] for p in parts]), bounds=WS, teacher=teacher)
+
+
+#: The paper's algorithm at test size: fewer optimised poses and steps (CPU time budget).
+FAST = dict(workspace=WS, max_poses=96, min_poses=48, steps=30, num_results=20)
+DEMO_POSES = (X_z(0.3, [0.35, -0.05, 0.0]), X_z(-0.5, [0.45, 0.08, 0.0]))
+
+
+@pytest.fixture(scope="module")
+def handle_task() -> Task:
+    demos = [Demo("mug_handle", "demo", X @ mug_handle_grasp(), "handle") for X in DEMO_POSES]
+    return make_task("mug_handle", demos, mug_field(*DEMO_POSES), workspace=WS)
+
+
+@pytest.fixture(scope="module")
+def body_task() -> Task:
+    X_OG = np.eye(4)  # top-down grasp across the wall of the mug at -x
+    X_OG[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    X_OG[:3, 3] = [-0.035, 0.0, 0.07]
+    demos = [Demo("mug_lip", "demo", X @ X_OG, "lip") for X in DEMO_POSES]
+    return make_task("mug_lip", demos, mug_field(*DEMO_POSES), workspace=WS)
+
+
+def pose_error(X, X_true) -> tuple[float, float]:
+    """(translation m, rotation deg), the parallel jaw's 180-degree flip about G z counted as equal."""
+    flip = np.diag([-1.0, -1.0, 1.0])
+    ang = min(rotation_angle_deg(X[:3, :3], X_true[:3, :3]), rotation_angle_deg(X[:3, :3], X_true[:3, :3] @ flip))
+    return float(np.linalg.norm(X[:3, 3] - X_true[:3, 3])), ang
+
+
+TEST_POSE = X_z(1.2, [0.42, 0.0, 0.0])
+DISTRACTOR = (np.array([[0.28, 0.14, 0.02], [0.29, 0.14, 0.035], [0.28, 0.15, 0.05]]), np.full(3, 0.008),
+              np.tile(OTHER, (3, 1)))
+
+
+@pytest.fixture(scope="module")
+def demo_result(handle_task) -> GraspResult:
+    return infer_poses(mug_field(TEST_POSE, extra=DISTRACTOR), handle_task, InferenceConfig(**FAST))
+
+
+def test_inference_recovers_the_moved_handle_grasp(demo_result):
+    assert demo_result.reason is None and demo_result.grasps
+    dt, dr = pose_error(demo_result.grasps[0]["X_WG"], TEST_POSE @ mug_handle_grasp())
+    assert dt < 0.01 and dr < 10.0, (dt, dr)
+    costs = [g["cost"] for g in demo_result.grasps]
+    assert costs == sorted(costs) and costs[0] < -0.9
+    assert set(demo_result.timings) >= {"voxel_filter", "proposals", "optimisation", "collision", "total"}
+
+
+def test_inference_is_deterministic_for_a_seed(handle_task, demo_result):
+    again = infer_poses(mug_field(TEST_POSE, extra=DISTRACTOR), handle_task, InferenceConfig(**FAST))
+    np.testing.assert_array_equal(demo_result.grasps[0]["X_WG"], again.grasps[0]["X_WG"])
+    assert [g["cost"] for g in again.grasps] == [g["cost"] for g in demo_result.grasps]
+
+
+def test_result_json_round_trip(demo_result, tmp_path):
+    demo_result.save(tmp_path / "grasps.json")
+    data = json.loads((tmp_path / "grasps.json").read_text())
+    assert data["format"] == "f3rm-drake-grasps" and data["version"] == 1 and data["task"] == "mug_handle"
+    back = GraspResult.load(tmp_path / "grasps.json")
+    np.testing.assert_allclose(back.grasps[0]["X_WG"], demo_result.grasps[0]["X_WG"])
+    w, x, y, z = data["grasps"][0]["quaternion_wxyz"]
+    assert abs(w * w + x * x + y * y + z * z - 1) < 1e-9
+
+
+def test_collision_rejects_a_hand_inside_geometry_and_keeps_a_free_one():
+    # A dense 6 x 6 x 6 cm block of density blobs at (0.4, 0, 0.1).
+    g = np.stack(np.meshgrid(*[np.arange(-0.03, 0.031, 0.01)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    block = BlobField(g + [0.4, 0.0, 0.1], 0.008, np.tile(BODY, (len(g), 1)), bounds=WS)
+    down = np.diag([1.0, -1.0, -1.0])  # approach straight down
+    inside, free = np.eye(4), np.eye(4)
+    inside[:3, :3] = free[:3, :3] = down
+    inside[:3, 3] = [0.4, 0.0, 0.08]  # fingertips in the block, palm on its top
+    free[:3, 3] = [0.5, 0.0, 0.1]  # beside the block (the hand is 6 cm thick along x, 20 cm wide along y)
+    mask = collision_free_mask(block, np.stack([inside, free]), InferenceConfig(**FAST))
+    assert mask.tolist() == [False, True]
+
+
+def test_hand_voxels_match_the_box_fallback():
+    pts_mesh, pts_box = hand_collision_points(0.0075), hand_collision_points(0.0075, use_meshes=False)
+    for m, b in zip(hand_meshes(), hand_meshes(use_meshes=False)):
+        np.testing.assert_allclose(m.bounds, b.bounds, atol=0.004)
+    assert pts_mesh.min(0)[2] > -0.14 and pts_mesh.max(0)[2] < 0.015  # fingertips end just past G
+    assert len(pts_mesh) > 500 and len(pts_box) > 500
+
+
+class FakeTextEncoder:
+    """Known phrases -> known unit vectors; anything else -> a hash-seeded random unit vector."""
+
+    def __init__(self, known: dict[str, np.ndarray]) -> None:
+        self.known = known
+
+    def __call__(self, texts: list[str]) -> torch.Tensor:
+        out = []
+        for t in texts:
+            if t in self.known:
+                out.append(self.known[t])
+            else:
+                seed = int(hashlib.sha1(t.encode()).hexdigest()[:8], 16)
+                out.append(random_unit_features(1, DIM, seed)[0])
+        v = torch.as_tensor(np.stack(out), dtype=torch.float32)
+        return v / v.norm(dim=1, keepdim=True)
+
+
+ENCODER = FakeTextEncoder({"the mug handle": HANDLE, "the mug body": BODY})
+
+
+def test_retrieval_and_language_guided_inference(handle_task, body_task):
+    field = mug_field(TEST_POSE, extra=DISTRACTOR)
+    cfg = InferenceConfig.language(**{**FAST, "steps": 60})
+    result = infer_language(field, [body_task, handle_task], "the mug handle", ENCODER, cfg)
+    assert result.task == "mug_handle" and result.retrieved_task == "mug_handle"
+    assert result.retrieval["mug_handle"] > result.retrieval["mug_lip"]
+    assert result.grasps, result.reason
+    dt, dr = pose_error(result.grasps[0]["X_WG"], TEST_POSE @ mug_handle_grasp())
+    assert dt < 0.01 and dr < 10.0, (dt, dr)
+    task, _ = retrieve_task([body_task, handle_task], ENCODER(["the mug body"])[0], 0.0075)
+    assert task.name == "mug_lip"
+
+
+@pytest.mark.parametrize("query", ["", "   ", "\n"])
+def test_empty_query_is_refused(handle_task, query):
+    with pytest.raises(ValueError, match="empty"):
+        infer_language(mug_field(TEST_POSE), [handle_task], query, ENCODER)
+
+
+def test_task_field_mismatch_is_refused(handle_task):
+    with pytest.raises(ValueError, match="teacher"):
+        infer_poses(mug_field(TEST_POSE, teacher="dino-vits8"), handle_task)
+
+
+def test_empty_scene_gives_an_empty_result_with_a_reason(handle_task):
+    empty = BlobField(np.array([[0.0, 0.0, -1.0]]), 0.01, BODY[None], bounds=WS)
+    result = infer_poses(empty, handle_task, InferenceConfig(**FAST))
+    assert result.grasps == [] and "no occupied voxel" in result.reason
+    assert json.loads(json.dumps(result.to_json()))["reason"] == result.reason
+
+
+def test_bad_demo_poses_are_refused():
+    with pytest.raises(ValueError, match="NaN"):
+        Demo("mug_handle", "demo", np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="rigid"):
+        Demo("mug_handle", "demo", np.diag([2.0, 1.0, 1.0, 1.0]))
+    far = np.eye(4)
+    far[:3, 3] = [2.0, 0.0, 0.1]
+    with pytest.raises(ValueError, match="outside the workspace"):
+        make_task("mug_handle", [Demo("mug_handle", "demo", far)], mug_field(TEST_POSE))
+
+
+def test_task_json_round_trip_and_alpha_recomputation(handle_task, tmp_path):
+    handle_task.save(tmp_path / "task.json")
+    back = Task.load(tmp_path / "task.json")
+    np.testing.assert_allclose(back.embedding(0.0075), handle_task.embedding(0.0075), rtol=1e-5)
+    assert back.query_points.shape == (100, 3) and back.teacher == "synthetic" and back.feature_dim == DIM
+    alpha5 = 1 - np.exp(-back.demo_density * 0.005)
+    np.testing.assert_allclose(back.embedding(0.005), (alpha5[..., None] * back.demo_features).mean(0), rtol=1e-5)
+    stds = back.query_points.std(0)
+    assert np.all((stds > 0.007) & (stds < 0.017))
+
+
+def test_demos_json_and_ground_truth(tmp_path):
+    X = DEMO_POSES[0] @ mug_handle_grasp()
+    gt = {"format": "f3rm-drake-ground-truth", "version": 1, "objects": [
+        {"name": "mug_0", "description": "a red mug", "role": "target", "task_poses": {"mug_handle": [X.tolist()]}},
+        {"name": "cup_1", "description": "a cup", "role": "distractor", "task_poses": {"mug_lip": [X.tolist()]}}]}
+    (tmp_path / "ground_truth.json").write_text(json.dumps(gt))
+    demos = make_demos_from_ground_truth(tmp_path, "mug_handle")
+    assert len(demos) == 1 and np.allclose(demos[0].X_WG, X) and "red mug" in demos[0].label
+    with pytest.raises(ValueError, match="mug_lip"):
+        make_demos_from_ground_truth(tmp_path, "screwdriver_handle")
+    save_demos(tmp_path / "demos.json", demos)
+    assert np.allclose(load_demos(tmp_path / "demos.json")[0].X_WG, X)
+    data = json.loads((tmp_path / "demos.json").read_text())
+    data["demos"][0]["quaternion_wxyz"] = [0.0, 1.0, 0.0, 0.0]
+    (tmp_path / "demos.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="disagrees"):
+        load_demos(tmp_path / "demos.json")
