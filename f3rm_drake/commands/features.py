@@ -21,12 +21,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", default=None, choices=["fp32", "bf16", "fp16"],
                         help="autocast dtype (default: fp16 on CUDA, bf16 on CPUs that support it, else fp32)")
     parser.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="CPU threads for torch (default: torch's; 1 is much faster on an oversubscribed CPU)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from f3rm_drake.teachers import extract_features, get_spec
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     spec = get_spec(args.teacher)
     if spec.privileged:
         print(f"note: {args.teacher} is PRIVILEGED: it reads the simulator's ground-truth labels "

@@ -136,6 +136,8 @@ def extract_features(scan_dir: str | Path, teacher, batch_size: int | None = Non
             raise ValueError(f"teacher {teacher!r} is a field baseline: its features are computed by the "
                              "field (`f3rm-drake train`), there is nothing to extract")
         teacher = get_teacher(teacher, **teacher_kwargs)
+    elif teacher_kwargs:
+        raise TypeError(f"teacher options {sorted(teacher_kwargs)} apply only when teacher is a name")
     scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir)
     width, height = scan.intrinsics.width, scan.intrinsics.height
     wf, hf = teacher.grid_size(width, height)

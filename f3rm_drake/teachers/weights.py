@@ -122,13 +122,11 @@ def _hub_cache_dir() -> str:
 
 
 def _download(repo: str, names: tuple[str, ...]) -> tuple[Path | None, str]:
-    os.environ.setdefault("HF_HUB_ETAG_TIMEOUT", "10")
-    os.environ.setdefault("HF_HUB_DOWNLOAD_TIMEOUT", "30")
     from huggingface_hub import hf_hub_download
     errors = []
     for n in names:
         try:
-            return Path(hf_hub_download(repo, n)), ""
+            return Path(hf_hub_download(repo, n, etag_timeout=10)), ""
         except Exception as e:  # noqa: BLE001 - report every failure to the user
             errors.append(f"{n}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
     return None, "; ".join(errors)
