@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -137,6 +138,11 @@ class ScanController(LeafSystem):
             np.array(times), np.array(knots).T, np.zeros((self._n, len(times))))
         self._dtraj = self._traj.derivative(1)
         self.capture_times = np.array(captures)
+
+    def desired_positions(self, t: float) -> np.ndarray:
+        """Panda positions the trajectory asks for at time ``t``."""
+        assert self._traj is not None, "call ScanController.set_views first"
+        return self._traj.value(min(t, self._traj.end_time())).ravel()
 
     def _calc(self, context, output) -> None:
         assert self._traj is not None, "call ScanController.set_views before simulating"
@@ -355,6 +361,26 @@ def _hold_scene_still(station: ScanStation, context) -> None:
     _robot_only_collisions(station, context)
 
 
+def _warn_if_path_touches_scene(station: ScanStation, context, dt: float = 0.05) -> None:
+    """Samples the controller's trajectory and warns where the robot would touch
+    the scene between views (IK keeps clear only at the views). The scan still
+    records where the camera really is; ``context`` is left at the start."""
+    plant, controller = station.plant, station.controller
+    plant_context = plant.GetMyContextFromRoot(context)
+    q_start = plant.GetPositions(plant_context, station.panda)
+    query = plant.get_geometry_query_input_port()
+    touching = []
+    for t in np.arange(0.0, controller.capture_times[-1], dt):
+        plant.SetPositions(plant_context, station.panda, controller.desired_positions(t))
+        if query.Eval(plant_context).ComputeSignedDistancePairwiseClosestPoints(0.0):
+            touching.append(t)
+    plant.SetPositions(plant_context, station.panda, q_start)
+    if touching:
+        views = sorted({int(np.searchsorted(controller.capture_times, t)) for t in touching})
+        warnings.warn(f"the arm's path touches the scene (or itself) on the way to view(s) {views}; "
+                      "the simulated arm is pushed off its path there (images stay correctly posed)")
+
+
 def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
                   sink: Callable[[Capture], None] | None = None, progress: bool = True) -> list[Capture]:
     """Moves through ``q_views`` (kinematically, or simulated) and records each view.
@@ -382,6 +408,7 @@ def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
         controller = station.controller
         controller.set_views(q_views)
         _hold_scene_still(station, context)
+        _warn_if_path_touches_scene(station, context)
         plant.SetPositions(plant_context, station.panda, q_views[0])
         plant.SetVelocities(plant_context, station.panda, np.zeros(len(q_views[0])))
         simulator = Simulator(station.diagram, context)

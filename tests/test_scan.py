@@ -137,12 +137,13 @@ def test_different_scene_seed_gives_different_images(tiny_scan, tmp_path):
     assert differing >= 10
 
 
-def test_dynamic_mode_puts_the_camera_where_kinematic_mode_does(tiny_scan, tmp_path):
+def test_dynamic_mode_puts_the_camera_where_kinematic_mode_does(tiny_scan, tmp_path, recwarn):
     html = tmp_path / "scan.html"
     kin = run_scan(tiny_scan / "scene", tmp_path / "kin", views=3, width=64, height=36,
                    mode="kinematic", html=html, progress=False)
     dyn = run_scan(tiny_scan / "scene", tmp_path / "dyn", views=3, width=64, height=36,
                    mode="dynamic", progress=False)
+    assert not [w for w in recwarn if "touches the scene" in str(w.message)]
     X_k, X_d = ScanDataset.load(kin).poses, ScanDataset.load(dyn).poses
     assert np.linalg.norm(X_k[:, :3, 3] - X_d[:, :3, 3], axis=1).max() < 0.003
     cos = (np.einsum("nij,nij->n", X_k[:, :3, :3], X_d[:, :3, :3]) - 1) / 2
