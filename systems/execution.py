@@ -313,8 +313,8 @@ class Trial:
                 "lift": lift, "contact": contact, "q_lift": q_lift}, "ok"
 
     # -- execution ----------------------------------------------------------------
-    def _play(self, segments: Sequence[PiecewisePolynomial], finger_events: Sequence[tuple[float, float]],
-              until: float | None = None) -> float:
+    def _play(self, segments: Sequence[PiecewisePolynomial], finger_events: Sequence[tuple[float, float]]
+              ) -> float:
         """Plays arm segments back to back from now (each shifted in time), with the
         finger command ramping between ``(duration after start, position)`` events;
         returns the end time of the arm motion."""
@@ -410,11 +410,12 @@ class Trial:
             outcome.reason = "missed"
 
     def touched_parts(self, name: str, contacts: Sequence[Contact]) -> set[str]:
-        """Parts of object ``name`` the contacts lie on: a part whose name is in the
-        collision geometry's name, and "lip" for contacts near a rim frame."""
+        """Parts of object ``name`` the contacts lie on: the part named in the collision
+        piece's name (``<part>_collision_<i>``); objects without a "lip" part get
+        "lip" for non-handle contacts within ``lip_depth`` below their rim frame."""
         obj = self.scene.object(name)
         part_names = sorted((p["name"] for p in obj.get("parts", [])), key=len, reverse=True)
-        rim = self._frame_now(name, "rim_center")
+        rim = None if "lip" in part_names else self._frame_now(name, "rim_center")
         parts = set()
         for c in contacts:
             geometry = c.geometry.split("::")[-1].lower()

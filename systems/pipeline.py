@@ -38,8 +38,8 @@ class PipelineConfig:
                                                               "color_rays_per_view": 1024})
     device: str = "cpu"
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
-    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 512, "min_poses": 128})
-    language: dict = dataclasses.field(default_factory=lambda: {"steps": 100, "max_poses": 256,
+    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64})
+    language: dict = dataclasses.field(default_factory=lambda: {"steps": 60, "max_poses": 256,
                                                                 "min_poses": 64})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False

@@ -1,0 +1,72 @@
+"""Time per trial by stage and success rates, at the default (CPU) sizes.
+
+``python -m f3rm_drake.bench trial [--teachers sim-oracle,density,rgb,intermediate]
+[--scenes 1] [--tasks mug_lip,...] [--language-scenes 1] [--out DIR] [--workers N]``
+
+Runs a (reduced) few-shot sweep per teacher and a language sweep for the
+teachers with text, through the evaluation harness (so a rerun with the same
+``--out`` resumes), then prints the mean seconds per stage per trial (scan,
+teacher, field, inference, planning, execution; stages reused from disk
+count zero) and the success counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from f3rm_drake.bench.common import print_table
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m f3rm_drake.bench trial", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--teachers", default="sim-oracle,density,rgb,intermediate")
+    parser.add_argument("--scenes", type=int, default=1, help="few-shot test scenes per task")
+    parser.add_argument("--tasks", default=None, help="comma-separated few-shot tasks (default: all)")
+    parser.add_argument("--language-scenes", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None, help="evaluation directory (default: a temp dir)")
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args(argv)
+
+    from f3rm_drake.evaluation.harness import load_records, run_sweep, write_tables
+    from f3rm_drake.evaluation.protocols import fewshot_trials, language_sessions
+    from f3rm_drake.scenes import TASK_FAMILIES
+    from f3rm_drake.systems.pipeline import STAGES, PipelineConfig
+    from f3rm_drake.teachers import get_spec
+
+    out = args.out or Path(tempfile.mkdtemp(prefix="f3rm_bench_trial_"))
+    tasks = tuple(args.tasks.split(",")) if args.tasks else TASK_FAMILIES
+    teachers = args.teachers.split(",")
+    for teacher in teachers:
+        config = PipelineConfig(teacher=teacher)
+        run_sweep(fewshot_trials(teacher, args.scenes, tasks), out, config, workers=args.workers)
+        if get_spec(teacher).has_text and args.language_scenes:
+            run_sweep(language_sessions(teacher, args.language_scenes), out, config, workers=args.workers)
+    rows = []
+    for protocol in ("fewshot", "language"):
+        for teacher in teachers:
+            mine = [r for r in _trial_records(out, protocol) if r["teacher"] == teacher]
+            if not mine:
+                continue
+            row = {"protocol": protocol, "teacher": teacher, "trials": len(mine)}
+            for stage in STAGES:
+                row[f"{stage} s"] = float(np.mean([r.get("stage_seconds", {}).get(stage, 0.0) for r in mine]))
+            outcomes = [q for q in load_records(out, protocol) if q["teacher"] == teacher]
+            row["success"] = f"{sum(bool(q['success']) for q in outcomes)}/{len(outcomes)}"
+            rows.append(row)
+    print_table(rows, f"Per trial (mean seconds by stage; language: per scene session) in {out}")
+    for protocol in ("fewshot", "language"):
+        if _trial_records(out, protocol):
+            print(write_tables(out, protocol))
+    return 0
+
+
+def _trial_records(out: Path, protocol: str) -> list[dict]:
+    from f3rm_drake.io import read_json
+
+    return [r for r in (read_json(p) for p in sorted((out / "trials" / protocol).rglob("*.json")))
+            if r.get("status") == "done"]
