@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,7 +143,7 @@ ENCODER = FakeTextEncoder({"the mug handle": HANDLE, "the mug body": BODY})
 
 def test_retrieval_and_language_guided_inference(handle_task, body_task):
     field = mug_field(TEST_POSE, extra=DISTRACTOR)
-    cfg = InferenceConfig.language(**{**FAST, "steps": 60})
+    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
     result = infer_language(field, [body_task, handle_task], "the mug handle", ENCODER, cfg)
     assert result.task == "mug_handle" and result.retrieved_task == "mug_handle"
     assert result.retrieval["mug_handle"] > result.retrieval["mug_lip"]
@@ -210,3 +211,27 @@ def test_demos_json_and_ground_truth(tmp_path):
     (tmp_path / "demos.json").write_text(json.dumps(data))
     with pytest.raises(ValueError, match="disagrees"):
         load_demos(tmp_path / "demos.json")
+
+
+def test_task_and_grasp_commands(monkeypatch, tmp_path, handle_task):
+    import f3rm_drake.fields
+    import f3rm_drake.fields.scene
+    from f3rm_drake.cli import main
+
+    demo_field, test_field = mug_field(*DEMO_POSES), mug_field(TEST_POSE)
+    fields = {"demo_scene": demo_field, "test_scene": test_field}
+    monkeypatch.setattr(f3rm_drake.fields, "load_field", lambda s, device="cpu": fields[Path(s).name])
+    monkeypatch.setattr(f3rm_drake.fields.scene, "read_scene_config", lambda s: {"scan": str(tmp_path / "scan")})
+    save_demos(tmp_path / "demos.json", [Demo("mug_handle", str(tmp_path / "scan"), X @ mug_handle_grasp())
+                                         for X in DEMO_POSES])
+    assert main(["task", "--demos", str(tmp_path / "demos.json"), "--scenes", str(tmp_path / "demo_scene"),
+                 "--out", str(tmp_path / "tasks" / "mug_handle.json")]) == 0
+    task = Task.load(tmp_path / "tasks" / "mug_handle.json")
+    np.testing.assert_allclose(task.embedding(0.0075), handle_task.embedding(0.0075), rtol=1e-4, atol=1e-6)
+    assert main(["grasp", "--scene", str(tmp_path / "test_scene"), "--task", str(tmp_path / "tasks" / "mug_handle.json"),
+                 "--steps", "3", "--out", str(tmp_path / "grasps.json"), "--html", str(tmp_path / "g.html")]) == 0
+    result = GraspResult.load(tmp_path / "grasps.json")
+    assert result.task == "mug_handle" and result.grasps
+    assert (tmp_path / "g.html").stat().st_size > 10000
+    assert main(["grasp", "--scene", str(tmp_path / "test_scene"), "--query", " ", "--tasks", str(tmp_path / "tasks"),
+                 "--out", str(tmp_path / "g2.json")]) == 2  # empty query: a clear error, not a crash

@@ -390,6 +390,13 @@ def infer_poses(field: FeatureField, task: Task, config: InferenceConfig | None 
     return _finish(pipe, result, t, R, cost)
 
 
+def check_query(query) -> str:
+    """The stripped query; ValueError when it is empty or whitespace."""
+    if not isinstance(query, str) or not query.strip():
+        raise ValueError(f"the language query is empty ({query!r}); name the object, e.g. 'the blue mug'")
+    return query.strip()
+
+
 def sample_negatives(query: str, config: InferenceConfig) -> list[str]:
     """LERF's negatives plus sampled object names that share no word with ``query``."""
     words = set(query.lower().split())
@@ -415,12 +422,10 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
     ``text_encoder`` maps a list of strings to L2-normalised (n, D) embeddings
     in the field's feature space (``f3rm_drake.teachers.get_text_encoder``).
     """
-    if not isinstance(query, str) or not query.strip():
-        raise ValueError(f"the language query is empty ({query!r}); name the object, e.g. 'the blue mug'")
+    query = check_query(query)
     cfg = config or InferenceConfig.language()
     _check_inputs(field, list(tasks), cfg)
     pipe = _Pipeline(field, cfg)
-    query = query.strip()
     negatives = sample_negatives(query, cfg)
     with torch.no_grad():
         emb = text_encoder([query] + negatives).to(pipe.device, pipe.dtype)
