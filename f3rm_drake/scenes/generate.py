@@ -34,6 +34,7 @@ PLACEMENT_MIN = np.array([0.35, -0.30])
 PLACEMENT_MAX = np.array([0.70, 0.30])
 #: Free gap between object footprints, and the drop height before settling.
 CLEARANCE = 0.015
+TARGET_CLEARANCE = 0.05
 DROP = 0.001
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "models" / "generated"
 
@@ -112,27 +113,34 @@ def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
     return False
 
 
-def layout(objs: list[SceneObject], rng: np.random.Generator, tries: int = 400) -> list[np.ndarray]:
-    """Random non-overlapping resting poses X_WO inside the workspace, in order."""
-    placed: list[np.ndarray] = []
+def layout(objs: list[SceneObject], rng: np.random.Generator, roles: list[str] | None = None,
+           tries: int = 400) -> list[np.ndarray]:
+    """Random non-overlapping resting poses X_WO inside the workspace, in order.
+
+    Footprints keep ``CLEARANCE`` apart, and ``TARGET_CLEARANCE`` around targets
+    (room for the hand)."""
+    roles = roles or ["distractor"] * len(objs)
+    placed: list[tuple[np.ndarray, float]] = []
     poses: list[np.ndarray] = []
     ws_min, ws_max = frames.WORKSPACE_MIN[:2] + 0.01, frames.WORKSPACE_MAX[:2] - 0.01
-    for obj in objs:
+    for obj, role in zip(objs, roles):
+        margin = TARGET_CLEARANCE if role == "target" else CLEARANCE
         if obj.mount is not None:
             parent, X_PO = obj.mount
             poses.append(poses[objs.index(parent)] @ X_PO @ transform(None, (0, 0, -DROP)))
             continue
         for _ in range(tries):
             R_rest = obj.rest[int(rng.integers(len(obj.rest)))]
-            R = rot_z(float(rng.uniform(-np.pi, np.pi))) @ R_rest
+            R = rot_z(float(rng.uniform(-obj.yaw_range, obj.yaw_range))) @ R_rest
             poly, z = _footprint(obj, R)
             centre = 0.5 * (poly.min(0) + poly.max(0))
-            xy = rng.uniform(PLACEMENT_MIN, PLACEMENT_MAX) - centre
+            lo, hi = obj.region if obj.region is not None else (PLACEMENT_MIN, PLACEMENT_MAX)
+            xy = rng.uniform(lo, hi) - centre
             poly = poly + xy
             if np.any(poly.min(0) < ws_min) or np.any(poly.max(0) > ws_max):
                 continue
-            if all(_separated(poly, other, CLEARANCE) for other in placed):
-                placed.append(poly)
+            if all(_separated(poly, other, max(margin, other_margin)) for other, other_margin in placed):
+                placed.append((poly, margin))
                 poses.append(transform(R, (xy[0], xy[1], z + (0.0 if obj.welded else DROP))))
                 break
         else:
@@ -250,7 +258,7 @@ def generate_scene(task_family: str, seed: int, num_distractors: int = 3, out_di
     objs, roles = build_objects(task_family, seed, num_distractors, role)
     rng = np.random.default_rng([SCENE_FAMILIES.index(task_family), seed, num_distractors,
                                  ROLES.index(role), 1])
-    poses = [rounded_pose(X) for X in layout(objs, rng)]
+    poses = [rounded_pose(X) for X in layout(objs, rng, roles)]
     header = (f"f3rm-drake scene {name}: task family {task_family}, seed {seed}, "
               f"{num_distractors} distractors, role {role}.\n"
               f"Objects at their settled rest poses; load with f3rm_drake.systems.world.add_scene,\n"

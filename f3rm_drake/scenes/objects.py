@@ -52,7 +52,9 @@ class SceneObject:
     objects (racks, holders) are fixed to the world; ``layout`` replaces the
     collision primitives for footprint / rest-height computations when the
     collision geometry is a mesh (drake_models items); ``mount`` = (parent,
-    X_PO) places the object on a welded parent instead of on the table.
+    X_PO) places the object on a welded parent instead of on the table;
+    ``region`` ((x_min, y_min), (x_max, y_max)) overrides where its centre goes
+    and ``yaw_range`` bounds its random yaw (+-, radians) about the rest pose.
     """
 
     category: str
@@ -67,6 +69,8 @@ class SceneObject:
     dims: dict = dataclasses.field(default_factory=dict)
     layout: list[Primitive] | None = None
     mount: tuple["SceneObject", np.ndarray] | None = None
+    region: tuple[tuple[float, float], tuple[float, float]] | None = None
+    yaw_range: float = np.pi
     name: str = ""
 
     def collision_primitives(self) -> list[Primitive]:
@@ -164,8 +168,9 @@ def make_mug(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
             lip_poses.append(gripper_pose(DOWN, radial, o + R @ p_O))
         p_W = o + R @ np.array([x_handle, 0.0, zc])
         outward, side = R @ np.array([1.0, 0, 0]), R @ np.array([0, 1.0, 0])
-        handle_poses = [gripper_pose(-outward, side, p_W),
-                        gripper_pose(-np.cos(0.5) * outward + np.sin(0.5) * DOWN, side, p_W)]
+        tilted = -np.cos(0.5) * outward + np.sin(0.5) * DOWN
+        handle_poses = [gripper_pose(DOWN, side, p_W), gripper_pose(-outward, side, p_W),
+                        gripper_pose(tilted, side, p_W)]
         return {"mug_lip": lip_poses, "mug_handle": handle_poses}
 
     volume = np.pi * r * r * h * 1000.0
@@ -335,10 +340,15 @@ def make_spoon(rng: np.random.Generator) -> SceneObject:
 
 
 # ----------------------------------------------------------------------------- cups and racks
-DEMO_CUPS = (dict(color="blue", material="plastic", radius=0.031, taper=0.005, height=0.088),
-             dict(color="white", material="paper", radius=0.033, taper=0.006, height=0.085))
+DEMO_CUPS = (dict(color="blue", material="plastic", radius=0.028, taper=0.005, height=0.088),
+             dict(color="white", material="paper", radius=0.029, taper=0.006, height=0.085))
 #: Gap between a peg tip and the inner bottom of a cup hung on it.
 PEG_CLEARANCE = 0.003
+#: Racks stand at the back of the workspace, long side across it, so they do not block
+#: the way to the cup.
+RACK_REGION = ((0.58, -0.2), (0.68, 0.2))
+#: A raised base (a stand), so a cup hung on a peg is held high enough to reach level.
+RACK_BASE_HEIGHT = 0.05
 
 
 def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
@@ -347,7 +357,7 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
         p = DEMO_CUPS[demo % len(DEMO_CUPS)]
     else:
         material = choice(rng, ("plastic", "paper", "ceramic", "glass"))
-        p = dict(color=choice(rng, MUG_COLORS), material=material, radius=float(rng.uniform(0.027, 0.034)),
+        p = dict(color=choice(rng, MUG_COLORS), material=material, radius=float(rng.uniform(0.024, 0.030)),
                  taper=float(rng.uniform(0.002, 0.007)), height=float(rng.uniform(0.075, 0.095)))
     rt, h = p["radius"], p["height"]
     rb, t, bottom, rim_h = rt - p["taper"], 0.003, 0.006, 0.012
@@ -362,16 +372,17 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
     rim_mesh = revolve([[r_at(zr) - t, zr], [r_at(zr), zr], [rt, h], [rt - t, h], [r_at(zr) - t, zr]])
     rim = Part("rim", f"the rim of {desc}", "cup rim", rim_mesh, **style,
                collision=ring_of_boxes(r_at(zr) - t, r_at(zr), zr, h, n=16, r_in_top=rt - t, r_out_top=rt))
-    z_grasp = 0.6 * h
+    z_grasp = 0.8 * h  # just below the rim band: high enough for the wrist to clear the table
 
     def task_poses(X_WO):
         R, o = X_WO[:3, :3], X_WO[:3, 3]
         p_W = o + R @ np.array([0, 0, z_grasp])
-        toward = _horizontal(p_W)  # approach from the robot's side
+        toward = _horizontal(p_W)  # approach from the robot's side, level, then yawed / tilted down
         poses = []
-        for yaw in np.deg2rad([0, 30, -30]):
-            approach = rot_z(yaw) @ toward
-            poses.append(gripper_pose(approach, np.cross(UP, approach), p_W))
+        for yaw, tilt in ((0, 0), (30, 0), (-30, 0), (90, 20), (-90, 20), (0, 50)):
+            level = rot_z(np.deg2rad(yaw)) @ toward
+            approach = np.cos(np.deg2rad(tilt)) * level + np.sin(np.deg2rad(tilt)) * DOWN
+            poses.append(gripper_pose(approach, np.cross(UP, level), p_W))
         return {"cup_grasp": poses}
 
     return SceneObject("cup", desc, {"color": p["color"], "material": p["material"],
@@ -392,7 +403,7 @@ def make_rack(rng: np.random.Generator, demo: int | None = None, min_peg_height:
         size = float(rng.uniform(0.006, 0.009))
         color, material = choice(rng, (("brown", "wood"), ("beige", "wood"), ("white", "plastic"),
                                        ("black", "metal"), ("grey", "plastic")))
-    spacing, base = 0.1, (0.1 * n + 0.04, 0.1, 0.02)
+    spacing, base = 0.1, (0.1 * n + 0.04, 0.1, RACK_BASE_HEIGHT)
     desc = f"a {color} {material} drying rack with {shape} pegs"
     style = look(color, material)
     base_prim = box(base, (0, 0, 0.5 * base[2]))
@@ -412,7 +423,8 @@ def make_rack(rng: np.random.Generator, demo: int | None = None, min_peg_height:
         frames_O[f"peg_{i}_tip"] = transform(None, (x, 0, base[2] + height))
     return SceneObject("drying rack", desc, {"color": color, "material": material,
                                              "size": "large" if n == 3 else "small", "pegs": shape},
-                       parts, mass=1.0, frames_O=frames_O, welded=True,
+                       parts, mass=1.0, frames_O=frames_O, welded=True, rest=[rot_z(0.5 * np.pi)],
+                       region=RACK_REGION, yaw_range=np.deg2rad(25),
                        dims={"peg_height": height, "peg_half_width": size, "pegs": n, "base": list(base)})
 
 
@@ -428,8 +440,13 @@ def place_on_peg_poses(X_WTip: np.ndarray, X_WCup: np.ndarray, X_WG_grasp: np.nd
 
 
 # ----------------------------------------------------------------------------- caterpillar
-DEMO_CATERPILLARS = (dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.014),
-                     dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.014))
+DEMO_CATERPILLARS = (dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.02),
+                     dict(body="green", ears="yellow", segments=5, radius=0.018, ear_w=0.012, ear_h=0.02))
+
+
+#: Where an ear is pinched: this fraction of its half-height above its centre; ear thickness.
+EAR_GRASP = 0.45
+EAR_THICKNESS = 0.012
 
 
 def make_caterpillar(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
@@ -441,7 +458,7 @@ def make_caterpillar(rng: np.random.Generator, demo: int | None = None) -> Scene
         p = dict(body=body_color, ears=choice(rng, [c for c in ("yellow", "red", "white", "orange", "blue", "pink")
                                                     if c != body_color]),
                  segments=int(rng.integers(4, 7)), radius=float(rng.uniform(0.015, 0.021)),
-                 ear_w=float(rng.uniform(0.010, 0.014)), ear_h=float(rng.uniform(0.012, 0.016)))
+                 ear_w=float(rng.uniform(0.010, 0.014)), ear_h=float(rng.uniform(0.018, 0.024)))
     rs, n = p["radius"], p["segments"]
     spacing, rh = 1.45 * rs, 1.3 * rs
     desc = f"a {p['body']} plush caterpillar toy"
@@ -461,10 +478,19 @@ def make_caterpillar(rng: np.random.Generator, demo: int | None = None) -> Scene
     ear_z = 1.75 * rh + 0.6 * p["ear_h"]
     for side, sign in (("left", 1.0), ("right", -1.0)):
         centre = (0.0, sign * (0.35 * rh + p["ear_w"]), ear_z)
-        prim = ellipsoid((0.006, p["ear_w"], p["ear_h"]), centre, rot_x(-sign * np.deg2rad(20)))
-        parts.append(Part(f"ear_{side}", f"the ear of {desc}", "caterpillar ear", prim.mesh(),
+        R_ear = rot_x(-sign * np.deg2rad(20))
+        # A flat oval ear (thin along x, so a pinch across it pushes straight, not out);
+        # the collision box is inscribed in the oval, its +-x faces on the ear's faces.
+        a = np.linspace(0.0, 2.0 * np.pi, 32, endpoint=False)
+        oval = np.stack([p["ear_w"] * np.cos(a), p["ear_h"] * np.sin(a)], 1)
+        pts = np.vstack([np.c_[np.full(32, s), oval] for s in (-EAR_THICKNESS / 2, EAR_THICKNESS / 2)])
+        mesh = trimesh.convex.convex_hull(pts)
+        mesh.apply_transform(transform(R_ear, centre))
+        prim = box((EAR_THICKNESS, np.sqrt(2) * p["ear_w"], np.sqrt(2) * p["ear_h"]), centre, R_ear)
+        parts.append(Part(f"ear_{side}", f"the ear of {desc}", "caterpillar ear", mesh,
                           **look(p["ears"], "plush"), collision=[prim]))
-        frames_O[f"ear_{side}"] = transform(None, centre)
+        # Pinch the upper half of the ear, so the fingertips stay clear of the head.
+        frames_O[f"ear_{side}"] = transform(R_ear, np.array(centre) + R_ear @ [0, 0, EAR_GRASP * p["ear_h"]])
 
     def task_poses(X_WO):
         R, o = X_WO[:3, :3], X_WO[:3, 3]
@@ -481,6 +507,11 @@ def make_caterpillar(rng: np.random.Generator, demo: int | None = None) -> Scene
 # ----------------------------------------------------------------------------- screwdrivers
 DEMO_SCREWDRIVERS = (dict(color="red", material="plastic", radius=0.015, handle=0.095, shaft=0.11),
                      dict(color="yellow", material="plastic", radius=0.016, handle=0.1, shaft=0.12))
+
+
+#: A lying handle is pinched this many handle radii above its axis (the finger pads reach
+#: 12 mm below the gripper frame).
+LYING_GRASP_LIFT = 0.6
 
 
 def make_screwdriver(rng: np.random.Generator, demo: int | None = None, standing: bool = False) -> SceneObject:
@@ -513,7 +544,8 @@ def make_screwdriver(rng: np.random.Generator, demo: int | None = None, standing
             return {"screwdriver_handle": [gripper_pose(DOWN, R @ np.array([1.0, 0, 0]), p_W),
                                            gripper_pose(DOWN, R @ np.array([0, 1.0, 0]), p_W)]}
         side = np.cross(UP, axis)
-        return {"screwdriver_handle": [gripper_pose(DOWN, side, o + R @ np.array([0, 0, f * Lh]))
+        lift = LYING_GRASP_LIFT * R_h * UP  # above the axis: fingertips stay off the table
+        return {"screwdriver_handle": [gripper_pose(DOWN, side, o + R @ np.array([0, 0, f * Lh]) + lift)
                                        for f in (0.5, 0.35, 0.65)]}
 
     return SceneObject("screwdriver", desc, {"color": color, "material": p["material"],
