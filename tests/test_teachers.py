@@ -312,8 +312,11 @@ def test_corrupt_or_truncated_cache_is_detected_and_rebuilt(scan, capsys):
     assert np.array_equal(load_features(scan, "sim-oracle").features, good)
 
 
-def test_image_teacher_end_to_end_random_init(scan):
+def test_image_teacher_end_to_end_random_init(scan, monkeypatch):
     fm = extract_features(scan, "clip-vit-b16", random_init=True, progress=False)
+    teacher = get_teacher("clip-vit-b16", random_init=True)
+    monkeypatch.setattr(teacher, "encode_frames", lambda *a: pytest.fail("cache not reused"))
+    assert np.array_equal(extract_features(scan, teacher, progress=False).features, fm.features)
     # 64x48 -> 298x224 -> 18x14 patches.
     assert fm.features.shape == (2, 14, 18, 512)
     assert fm.features.shape[1:3][::-1] == TEACHERS["clip-vit-b16"].grid_size(64, 48)

@@ -21,6 +21,7 @@ rebuilt, never used.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 from pathlib import Path
@@ -33,6 +34,8 @@ from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 from f3rm_drake.teachers.base import FeatureMaps
 from f3rm_drake.teachers.registry import TeacherSpec, get_spec, get_teacher
+from f3rm_drake.teachers.teacher import cache_key
+from f3rm_drake.teachers.weights import resolve_weights
 
 FORMAT = "f3rm-drake-features"
 VERSION = 1
@@ -130,19 +133,21 @@ def extract_features(scan_dir: str | Path, teacher, batch_size: int | None = Non
     ``get_teacher(name, **teacher_kwargs)``, which fails before any work when
     weights are missing). Returns the cached ``FeatureMaps``.
     """
+    scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir)
     if isinstance(teacher, str):
         spec = get_spec(teacher)
         if spec.kind == "field":
             raise ValueError(f"teacher {teacher!r} is a field baseline: its features are computed by the "
                              "field (`f3rm-drake train`), there is nothing to extract")
-        teacher = get_teacher(teacher, **teacher_kwargs)
+        weights = resolve_weights(spec, checkpoint=teacher_kwargs.get("checkpoint"),
+                                  random_init=teacher_kwargs.get("random_init", False))
     elif teacher_kwargs:
         raise TypeError(f"teacher options {sorted(teacher_kwargs)} apply only when teacher is a name")
-    scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir)
-    width, height = scan.intrinsics.width, scan.intrinsics.height
-    wf, hf = teacher.grid_size(width, height)
-    key = {**teacher.cache_key(), "content": content_digest(scan, teacher.spec)}
-    directory = cache_dir(scan.root, teacher.name)
+    else:
+        spec, weights = teacher.spec, teacher.weights
+    # Through JSON, so tuples compare equal to the lists read back from meta.json.
+    key = json.loads(json.dumps({**cache_key(spec, weights), "content": content_digest(scan, spec)}))
+    directory = cache_dir(scan.root, spec.name)
     if (directory / META_FILE).is_file():
         try:
             meta, arr = _read_cache(directory)
@@ -153,6 +158,10 @@ def extract_features(scan_dir: str | Path, teacher, batch_size: int | None = Non
             reason = f"it is unusable: {e}"
         if progress:
             print(f"rebuilding {directory}: {reason}", flush=True)
+    if isinstance(teacher, str):
+        teacher = get_teacher(teacher, **teacher_kwargs)  # the model is built only on a cache miss
+    width, height = scan.intrinsics.width, scan.intrinsics.height
+    wf, hf = teacher.grid_size(width, height)
 
     if batch_size is None:
         batch_size = 8 if teacher.device.type == "cuda" else 2

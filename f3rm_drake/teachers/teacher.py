@@ -51,6 +51,13 @@ def inference_context(device: str | torch.device, dtype: torch.dtype) -> Iterato
                 yield
 
 
+def cache_key(spec: TeacherSpec, weights: Weights) -> dict:
+    """Everything a teacher's features depend on apart from the scan content
+    (known before the model is built)."""
+    return {"teacher": spec.name, "arch": spec.arch, "weights": weights.identity,
+            "preprocessing": spec.preprocessing.to_dict(), "code_version": FEATURE_CODE_VERSION}
+
+
 @functools.lru_cache(maxsize=4)
 def build_network(spec: TeacherSpec, weights: Weights, device: str, dtype: torch.dtype) -> torch.nn.Module:
     """The dense network of an image teacher, built once per process, with its
@@ -97,8 +104,7 @@ class Teacher(abc.ABC):
 
     def cache_key(self) -> dict:
         """Everything the features depend on apart from the scan content."""
-        return {"teacher": self.name, "arch": self.spec.arch, "weights": self.weights.identity,
-                "preprocessing": self.spec.preprocessing.to_dict(), "code_version": FEATURE_CODE_VERSION}
+        return cache_key(self.spec, self.weights)
 
     @abc.abstractmethod
     def encode_frames(self, scan: ScanDataset, indices: Sequence[int]) -> torch.Tensor:
