@@ -447,9 +447,11 @@ class Trial:
         cfg = self.config.planning
         above = cfg.pregrasp_distance if above is None else above
         planner = self.planner()
+        robot = [planner.plant.get_body(b) for b in planner.plant.GetBodyIndices(planner.world.panda)]
         for name in held:  # the held object moves with the hand: ignore it while planning
             for body in planner.object_bodies(name):
-                planner.checker.SetCollisionFilteredWithAllBodies(body)
+                for r in robot:
+                    planner.checker.SetCollisionFilteredBetween(r, body, True)
         q_now = self.station.panda_positions()[:ARM_DOFS]
         q_pre = planner.solve_ik(lifted(X_WG, above), q_now)
         if q_pre is None:
