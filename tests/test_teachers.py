@@ -293,6 +293,14 @@ def test_cache_is_reused_then_invalidated_by_weights_or_preprocessing(scan, monk
     assert rebuilt.features.shape == (2, 6, 8, 384)
     assert (cache_dir(scan, "sim-oracle") / "features.npy").stat().st_mtime_ns != mtime
     assert np.array_equal(load_features(scan, "sim-oracle").features, first.features)
+    # New label content: load_features refuses the stale cache, extract_features recomputes.
+    import cv2
+    label_path = scan / "labels" / "frame_00000.png"
+    cv2.imwrite(str(label_path), np.full((48, 64), 50, np.uint16))
+    with pytest.raises(CorruptCacheError, match="different scan content"):
+        load_features(scan, "sim-oracle")
+    table = np.asarray(extract_features(scan, "sim-oracle", progress=False).features[0], np.float32)
+    assert np.allclose(table, table[0, 0], atol=1e-3)
 
 
 def test_corrupt_or_truncated_cache_is_detected_and_rebuilt(scan, capsys):
