@@ -347,6 +347,8 @@ PEG_CLEARANCE = 0.003
 #: Racks stand at the back of the workspace, long side across it, so they do not block
 #: the way to the cup.
 RACK_REGION = ((0.58, -0.2), (0.68, 0.2))
+#: Cups stand in front of the rack, not so close to the robot that a level grasp folds the arm.
+CUP_REGION = ((0.45, -0.28), (0.55, 0.28))
 #: A raised base (a stand), so a cup hung on a peg is held high enough to reach level.
 RACK_BASE_HEIGHT = 0.05
 
@@ -386,7 +388,8 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
         return {"cup_grasp": poses}
 
     return SceneObject("cup", desc, {"color": p["color"], "material": p["material"],
-                                     "size": "small" if rt * h < 0.0027 else "large"}, [body, rim], mass=0.08,
+                                     "size": "small" if rt * h < 0.0024 else "large"}, [body, rim], mass=0.08,
+                       region=CUP_REGION,
                        frames_O={"rim_center": transform(None, (0, 0, h))}, task_poses=task_poses,
                        dims={"radius": rt, "bottom_radius": rb, "height": h, "wall": t, "bottom": bottom,
                              "grasp_height": z_grasp})
