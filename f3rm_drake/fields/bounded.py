@@ -61,6 +61,10 @@ class BoundedField(FeatureField):
     def _intermediate(self, x01: torch.Tensor) -> torch.Tensor:
         """The geometry / colour network's hidden features (the 'intermediate' baseline)."""
 
+    def _density_and_color(self, x01: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Both in one pass where the colour shares the density network (NeRF); None otherwise."""
+        return None
+
     @abc.abstractmethod
     def config_dict(self) -> dict[str, Any]:
         """JSON-serialisable arguments that rebuild this field (see ``fields.scene``)."""
@@ -103,7 +107,11 @@ class BoundedField(FeatureField):
         n = origins.shape[0]
         ray_idx, t, delta = sample_rays(origins, dirs, self.occupancy, self.render_step, t_min, t_max)
         pts = origins[ray_idx] + dirs[ray_idx] * t[:, None]
-        weights = composite_weights(self.density(pts), delta, ray_idx, n)
+        x01 = self.normalize(pts)
+        shared = self._density_and_color(x01) if "rgb" in outputs else None
+        sigma = shared[0] if shared is not None else self._density(x01)
+        sigma = torch.where(self._inside(x01), sigma, torch.zeros_like(sigma))
+        weights = composite_weights(sigma, delta, ray_idx, n)
         out: dict[str, Any] = {"accumulation": torch.zeros(n, device=origins.device).index_add(0, ray_idx, weights)}
         keep = weights > MIN_WEIGHT
         w_k, idx_k, pts_k = weights[keep], ray_idx[keep], pts[keep]
@@ -112,7 +120,8 @@ class BoundedField(FeatureField):
             out["t"] = torch.where(out["accumulation"] > 1e-6, t_sum / out["accumulation"].clamp(min=1e-6),
                                    torch.zeros_like(t_sum))
         if "rgb" in outputs:
-            out["rgb"] = accumulate(w_k, self.color(pts_k), idx_k, n)
+            rgb = shared[1][keep] if shared is not None else self.color(pts_k)
+            out["rgb"] = accumulate(w_k, rgb, idx_k, n)
         if "feature" in outputs:
             out["feature"] = accumulate(w_k, self.feature(pts_k), idx_k, n)
         if return_samples:

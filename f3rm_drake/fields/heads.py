@@ -33,6 +33,11 @@ def color_head_config() -> HeadConfig:
     return HeadConfig(HashEncodingConfig(8, 4, 18, 16, 512), num_frequencies=0, hidden_dim=64, num_layers=1)
 
 
+def frequency_feature_head() -> HeadConfig:
+    """The feature head the authors' release most likely ran: frequency encoding only (no hash grid)."""
+    return HeadConfig(hash_grid=None, num_frequencies=6)
+
+
 def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> torch.nn.Sequential:
     """``num_layers`` hidden ReLU layers of ``hidden_dim`` then a linear layer to ``out_dim``."""
     layers: list[torch.nn.Module] = []

@@ -18,9 +18,9 @@ def camera_rays(X_WC: np.ndarray | torch.Tensor, intrinsics: CameraIntrinsics, u
                 v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """World rays through pixel coordinates (u, v) (pixel centres at integer + 0.5).
 
-    Returns origins (N, 3), unit directions (N, 3) and ``z_per_t`` (N,): optical-axis
-    depth per unit of ray distance. ``X_WC`` (4, 4) OpenCV camera-to-world; a
-    tensor keeps gradients (pose refinement).
+    ``X_WC``: one (4, 4) OpenCV camera-to-world pose, or (N, 4, 4), one per pixel; a
+    tensor keeps gradients (pose refinement). Returns origins (N, 3), unit
+    directions (N, 3) and ``z_per_t`` (N,): optical-axis depth per unit of ray distance.
     """
     dev, dt = u.device, u.dtype
     X = X_WC if isinstance(X_WC, torch.Tensor) else torch.as_tensor(np.asarray(X_WC), dtype=dt, device=dev)
@@ -28,10 +28,10 @@ def camera_rays(X_WC: np.ndarray | torch.Tensor, intrinsics: CameraIntrinsics, u
     d_cam = torch.stack([(u.reshape(-1) - intrinsics.cx) / intrinsics.fx,
                          (v.reshape(-1) - intrinsics.cy) / intrinsics.fy,
                          torch.ones_like(u.reshape(-1))], dim=-1)
-    norm = d_cam.norm(dim=-1, keepdim=True)
-    d_cam = d_cam / norm
-    dirs = d_cam @ X[:3, :3].T
-    return X[:3, 3].expand_as(dirs), dirs, d_cam[:, 2]
+    d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
+    if X.dim() == 2:
+        return X[:3, 3].expand_as(d_cam), d_cam @ X[:3, :3].T, d_cam[:, 2]
+    return X[:, :3, 3], torch.einsum("nij,nj->ni", X[:, :3, :3], d_cam), d_cam[:, 2]
 
 
 def image_pixels(intrinsics: CameraIntrinsics, stride: int = 1, device="cpu",
@@ -161,3 +161,25 @@ def weight_quantile_samples(weights: torch.Tensor, t: torch.Tensor, ray_idx: tor
     hi = (starts + counts - 1).clamp(min=0)[:, None]
     idx = torch.minimum(torch.maximum(idx, lo), hi).clamp(max=len(t) - 1)
     return t[idx], acc
+
+
+def distortion_loss(weights: torch.Tensor, t: torch.Tensor, delta: float, ray_idx: torch.Tensor,
+                    num_rays: int, scale: float = 1.0) -> torch.Tensor:
+    """Mip-NeRF 360 distortion loss of packed samples (distances divided by ``scale``), mean over rays.
+
+    sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 delta, in O(samples) with per-ray prefix sums.
+    """
+    if weights.numel() == 0:
+        return weights.sum()
+    m, d = t / scale, delta / scale
+    starts = _ray_starts(ray_idx, num_rays)[ray_idx]
+
+    def exclusive(x: torch.Tensor) -> torch.Tensor:
+        cs = torch.cumsum(x, 0)
+        ex = cs - x
+        return ex - ex[starts]
+
+    w_before, wm_before = exclusive(weights), exclusive(weights * m)
+    inter = 2 * weights * (m * w_before - wm_before)
+    intra = weights ** 2 * d / 3
+    return (inter + intra).sum() / num_rays

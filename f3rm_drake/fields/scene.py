@@ -35,8 +35,9 @@ WORLD_FRAME = "panda_link0"
 
 def _field_classes() -> dict[str, type[BoundedField]]:
     from f3rm_drake.fields.fusion import FusionField
+    from f3rm_drake.fields.nerf import NerfField
 
-    return {FusionField.kind: FusionField}
+    return {FusionField.kind: FusionField, NerfField.kind: NerfField}
 
 
 def save_field(field: BoundedField, scene_dir: str | os.PathLike, metrics: dict | None = None) -> Path:

@@ -1,0 +1,53 @@
+"""``f3rm-drake train``: learn a feature field from a scan and its teacher features."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = ("Train a feature field (fusion: TSDF + distilled heads, needs depth; nerf: hash-grid NeRF "
+        "then a distilled feature field) on a scan and write a scene directory.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="scan directory (nerfstudio format)")
+    parser.add_argument("--teacher", required=True,
+                        help="teacher whose cached features to distil (see `f3rm-drake teachers`), "
+                             "or a baseline: density, rgb, intermediate")
+    parser.add_argument("--field", default="fusion", choices=["fusion", "nerf"], help="field kind")
+    parser.add_argument("--out", required=True, type=Path, help="scene directory to write")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="training steps (fusion: head distillation steps; nerf: RGB steps)")
+    parser.add_argument("--feature-steps", type=int, default=None, help="nerf: feature distillation steps")
+    parser.add_argument("--feature-encoding", default="hash", choices=["hash", "frequency"],
+                        help="feature head input: hash grid + frequencies (paper) or frequencies only")
+    parser.add_argument("--pose-refinement", action="store_true", help="nerf: refine camera poses (SO3xR3)")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    parser.add_argument("--resume", action="store_true", help="nerf: continue from the last checkpoint")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not (args.overwrite or args.resume):
+        raise FileExistsError(f"{args.out} already exists; choose another --out or pass --overwrite")
+    import dataclasses
+
+    from f3rm_drake.fields import train_field
+    from f3rm_drake.fields.fusion import FusionConfig
+    from f3rm_drake.fields.heads import frequency_feature_head
+    from f3rm_drake.fields.nerf import NerfConfig
+
+    config = FusionConfig() if args.field == "fusion" else NerfConfig(pose_refinement=args.pose_refinement)
+    if args.feature_encoding == "frequency":
+        config = dataclasses.replace(config, feature_head=frequency_feature_head())
+    if args.feature_steps is not None:
+        if args.field != "nerf":
+            raise ValueError("--feature-steps applies to --field nerf; use --steps for fusion")
+        config = dataclasses.replace(config, feature_steps=args.feature_steps)
+    field = train_field(args.data, args.teacher, args.field, steps=args.steps, device=args.device, out=args.out,
+                        config=config, resume=args.resume)
+    shown = {k: v for k, v in field.metrics.items() if k not in ("config", "heldout_frames")}
+    print(json.dumps(shown, indent=1, default=str))
+    print(f"scene written to {args.out}")
+    return 0

@@ -1,0 +1,62 @@
+"""``f3rm-drake view``: a Meshcat page of a trained field (RGB, feature PCA, text similarity)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+HELP = ("Write a self-contained Meshcat page of a scene directory: the field's surface points coloured by "
+        "RGB, by a PCA of the features, and by similarity to a text query (teachers with text).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", required=True, type=Path, help="scene directory (from `f3rm-drake train`)")
+    parser.add_argument("--html", required=True, type=Path, help="HTML file to write")
+    parser.add_argument("--query", default=None, help="text query for a similarity heatmap")
+    parser.add_argument("--voxel", type=float, default=0.0075, help="point spacing (m)")
+    parser.add_argument("--device", default="cpu", help="torch device")
+
+
+def _cloud(meshcat, path: str, xyz: np.ndarray, rgb01: np.ndarray, point_size: float) -> None:
+    from pydrake.perception import BaseField, Fields, PointCloud
+
+    cloud = PointCloud(len(xyz), Fields(BaseField.kXYZs | BaseField.kRGBs))
+    cloud.mutable_xyzs()[:] = xyz.T
+    cloud.mutable_rgbs()[:] = (np.clip(rgb01, 0, 1) * 255).astype(np.uint8).T
+    meshcat.SetObject(path, cloud, point_size=point_size)
+
+
+def run(args: argparse.Namespace) -> int:
+    from f3rm_drake.fields import load_field
+    from f3rm_drake.fields.visualize import batched, heatmap_colors, pca_colors, similarity, surface_points
+
+    field = load_field(args.scene, args.device)
+    text_encoder = None
+    if args.query:  # fail on a teacher without text before the slow part
+        from f3rm_drake.teachers import get_text_encoder
+
+        text_encoder = get_text_encoder(field.teacher, device=args.device)
+    pts = surface_points(field, args.voxel)
+    if len(pts) == 0:
+        raise ValueError(f"the field in {args.scene} has no surface points (alpha >= 0.5) inside its bounds")
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+    xyz = pts.cpu().numpy().astype(float)
+    _cloud(meshcat, "field/rgb", xyz, batched(field.color, pts).cpu().numpy(), args.voxel)
+    feats = batched(field.feature, pts)
+    _cloud(meshcat, "field/feature_pca", xyz, pca_colors(feats), args.voxel)
+    meshcat.SetProperty("field/feature_pca", "visible", False)
+    if text_encoder is not None:
+        q = text_encoder([args.query])[0]
+        _cloud(meshcat, "field/similarity", xyz, heatmap_colors(similarity(feats, q)), args.voxel)
+        meshcat.SetProperty("field/rgb", "visible", False)
+    args.html.parent.mkdir(parents=True, exist_ok=True)
+    from f3rm_drake.io import atomic_write_bytes
+
+    atomic_write_bytes(args.html, meshcat.StaticHtml().encode())
+    print(f"{len(xyz)} points; page written to {args.html} (toggle field/rgb, feature_pca"
+          f"{', similarity' if text_encoder else ''} in the Meshcat controls)")
+    return 0

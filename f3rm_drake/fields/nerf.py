@@ -1,0 +1,268 @@
+"""The ``nerf`` field: a hash-grid RGB NeRF (nerfacto-like), then a distilled feature field.
+
+Stage 1 fits density and colour to the scan's images (4096 rays per batch, Adam
+lr 1e-2, distortion loss, an occupancy grid for empty-space skipping, optional
+SO3xR3 camera refinement). Stage 2 freezes the geometry and distils the teacher
+into the feature head with one ray per feature cell (the intrinsics rescaled to
+the feature grid, never upsampled features; see ``fields.distill``). The field
+is bounded to the scan's box, so no scene contraction is needed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_optimizer, surface_samples
+from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
+from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
+from f3rm_drake.fields.rendering import camera_rays, distortion_loss
+from f3rm_drake.io import atomic_write_bytes
+from f3rm_drake.teachers.base import FeatureMaps
+
+
+@dataclasses.dataclass
+class NerfConfig:
+    """NeRF + feature-field settings (defaults: the paper's, see ``docs/fields.md``)."""
+
+    density_grid: HashEncodingConfig = dataclasses.field(
+        default_factory=lambda: HashEncodingConfig(16, 2, 19, 16, 2048, init_scale=1e-4))
+    geo_feature_dim: int = 15
+    hidden_dim: int = 64
+    feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
+    steps: int = 2000
+    feature_steps: int = 2000
+    rays_per_batch: int = 4096
+    feature_rays_per_batch: int = 4096
+    lr: float = 1e-2
+    distortion_weight: float = 0.002
+    render_samples: int = 512  # fine samples across the box diagonal
+    occupancy_resolution: int = 128
+    occupancy_every: int = 16
+    occupancy_alpha: float = 0.005
+    warmup_steps: int = 64  # before the first occupancy update every cell is sampled
+    pose_refinement: bool = False
+    pose_lr: float = 6e-4
+    samples_per_feature_ray: int = 2
+    max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)
+    checkpoint_every: int = 500
+
+
+def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    return torch.exp(x.clamp(-15.0, 15.0))
+
+
+class NerfField(BoundedField):
+    """Density hash grid + geometry MLP, view-independent colour MLP, hash-grid feature head."""
+
+    kind = "nerf"
+
+    def __init__(self, teacher: str, feature_dim: int, bounds, density_grid: HashEncodingConfig,
+                 geo_feature_dim: int, hidden_dim: int, render_step: float, occupancy_resolution: int,
+                 feature_head: HeadConfig | None) -> None:
+        res = int(occupancy_resolution)
+        super().__init__(teacher, feature_dim, torch.as_tensor(bounds), render_step, (res, res, res), hidden_dim)
+        self.config_args = {"density_grid": dataclasses.asdict(density_grid), "geo_feature_dim": geo_feature_dim,
+                            "hidden_dim": hidden_dim, "render_step": render_step,
+                            "occupancy_resolution": res}
+        self.grid = HashEncoding(density_grid)
+        self.geo_mlp = mlp(self.grid.output_dim, hidden_dim, 1, 1 + geo_feature_dim)
+        self.color_mlp = mlp(geo_feature_dim, hidden_dim, 2, 3)
+        self.background = torch.nn.Parameter(torch.zeros(3))  # colour of rays that leave the box
+        self.feature_head = FieldHead(feature_head, feature_dim) if feature_head is not None else None
+
+    def _geo(self, x01: torch.Tensor) -> torch.Tensor:
+        return self.geo_mlp(self.grid(x01))
+
+    def _sigma(self, geo: torch.Tensor) -> torch.Tensor:
+        return _trunc_exp(geo[:, 0] - 1.0) * (1.0 / float(self.occupancy.cell_size.min()))
+
+    def _density(self, x01: torch.Tensor) -> torch.Tensor:
+        return self._sigma(self._geo(x01))
+
+    def _color(self, x01: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.color_mlp(self._geo(x01)[:, 1:]))
+
+    def _density_and_color(self, x01: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        geo = self._geo(x01)
+        return self._sigma(geo), torch.sigmoid(self.color_mlp(geo[:, 1:]))
+
+    def _feature(self, x01: torch.Tensor) -> torch.Tensor:
+        if self.feature_head is None:
+            raise ValueError(f"this field was trained without a feature head (teacher {self.teacher!r})")
+        return self.feature_head(x01)
+
+    def _intermediate(self, x01: torch.Tensor) -> torch.Tensor:
+        return self.geo_mlp[:-1](self.grid(x01))
+
+    def config_dict(self) -> dict[str, Any]:
+        return {"teacher": self.teacher, "feature_dim": self.feature_dim, "bounds": self.bounds.tolist(),
+                **self.config_args,
+                "feature_head": dataclasses.asdict(self.feature_head.config) if self.feature_head else None}
+
+    @classmethod
+    def from_config(cls, c: dict[str, Any]) -> "NerfField":
+        return cls(c["teacher"], c["feature_dim"], c["bounds"], HashEncodingConfig(**c["density_grid"]),
+                   c["geo_feature_dim"], c["hidden_dim"], c["render_step"], c["occupancy_resolution"],
+                   HeadConfig.from_dict(c["feature_head"]) if c["feature_head"] is not None else None)
+
+    @torch.no_grad()
+    def update_occupancy(self, alpha_threshold: float, chunk: int = 65536) -> None:
+        """Marks the cells whose density at a jittered point gives alpha above the threshold."""
+        centres = self.occupancy.cell_centres()
+        jitter = (torch.rand_like(centres) - 0.5) * self.occupancy.cell_size
+        pts = centres + jitter
+        occ = torch.cat([1 - torch.exp(-self.density(pts[s:s + chunk]) * self.render_step) > alpha_threshold
+                         for s in range(0, len(pts), chunk)])
+        self.occupancy.occupied.copy_(occ.reshape(self.occupancy.occupied.shape) | self._dilated())
+
+    def _dilated(self) -> torch.Tensor:
+        # keep the previous occupancy's 1-cell neighbourhood so thin surfaces are not lost between updates
+        occ = self.occupancy.occupied.float()[None, None]
+        return torch.nn.functional.max_pool3d(occ, 3, 1, 1)[0, 0] > 0.5
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (N, 3, 3) of axis-angle vectors (N, 3) (Rodrigues)."""
+    theta = w.norm(dim=-1, keepdim=True).clamp(min=1e-8)
+    k = w / theta
+    K = torch.zeros(w.shape[0], 3, 3, device=w.device, dtype=w.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(1, 2)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    return torch.eye(3, device=w.device, dtype=w.dtype) + s * K + (1 - c) * (K @ K)
+
+
+class PoseRefinement(torch.nn.Module):
+    """SO3 x R3 corrections of the training poses: X' = [R exp(w) | t + dt]."""
+
+    def __init__(self, poses: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("poses", poses.float())
+        self.delta = torch.nn.Parameter(torch.zeros(poses.shape[0], 6))
+
+    def forward(self, frame_idx: torch.Tensor) -> torch.Tensor:
+        X = self.poses[frame_idx].clone()
+        d = self.delta[frame_idx]
+        X[:, :3, :3] = X[:, :3, :3] @ so3_exp(d[:, :3])
+        X[:, :3, 3] = X[:, :3, 3] + d[:, 3:]
+        return X
+
+
+def _checkpoint_path(out: Path) -> Path:
+    return out.parent / f".{out.name}.checkpoint.pt"
+
+
+def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
+                     bounds: np.ndarray, config: NerfConfig | None = None, device: str | torch.device = "cpu",
+                     steps: int | None = None, progress: bool = True, checkpoint_dir: Path | None = None,
+                     resume: bool = False, seed: int = 0) -> NerfField:
+    """Stage 1 (RGB NeRF, ``steps``) then stage 2 (feature distillation, ``config.feature_steps``)."""
+    cfg = config or NerfConfig()
+    steps = cfg.steps if steps is None else steps
+    device = torch.device(device)
+    torch.manual_seed(seed)
+    bounds_t = torch.as_tensor(bounds, dtype=torch.float32)
+    diag = float((bounds_t[1] - bounds_t[0]).norm())
+    feature_dim = features.feature_dim if features is not None else \
+        {"density": 1, "rgb": 4, "intermediate": cfg.hidden_dim}[teacher]
+    field = NerfField(teacher, feature_dim, bounds_t, cfg.density_grid, cfg.geo_feature_dim, cfg.hidden_dim,
+                      diag / cfg.render_samples, cfg.occupancy_resolution,
+                      cfg.feature_head if features is not None else None).to(device)
+    # RGB supervision at most max_image_width wide (intrinsics rescaled, images area-resampled)
+    intr = dataset.intrinsics
+    scale = min(1.0, cfg.max_image_width / intr.width)
+    w, h = max(1, round(intr.width * scale)), max(1, round(intr.height * scale))
+    intr_s = intr.scaled(w, h)
+    import cv2
+
+    images = torch.from_numpy(np.stack([cv2.resize(dataset.load_image(i), (w, h), interpolation=cv2.INTER_AREA)
+                                        for i in frames]))  # (F, h, w, 3) uint8
+    poses = PoseRefinement(torch.as_tensor(np.stack([dataset.frames[i].X_WC for i in frames]))).to(device)
+    params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
+    opt = make_optimizer(params, cfg.lr)
+    pose_opt = make_optimizer(poses.parameters(), cfg.pose_lr) if cfg.pose_refinement else None
+    start = 0
+    ckpt = _checkpoint_path(checkpoint_dir) if checkpoint_dir is not None else None
+    if resume:
+        if ckpt is None or not ckpt.is_file():
+            raise FileNotFoundError(f"no checkpoint to resume from ({ckpt}); train without --resume")
+        state = torch.load(ckpt, map_location=device, weights_only=False)
+        field.load_state_dict(state["field"])
+        poses.load_state_dict(state["poses"])
+        opt.load_state_dict(state["opt"])
+        if pose_opt is not None and state.get("pose_opt"):
+            pose_opt.load_state_dict(state["pose_opt"])
+        start = int(state["step"])
+    gen = torch.Generator().manual_seed(seed + start)
+    bar = tqdm(range(start, steps), desc="nerf rgb", disable=not progress, initial=start, total=steps)
+    for step in bar:
+        if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
+            field.update_occupancy(cfg.occupancy_alpha)
+        fi = torch.randint(0, len(frames), (cfg.rays_per_batch,), generator=gen)
+        px = torch.randint(0, w * h, (cfg.rays_per_batch,), generator=gen)
+        rows, cols = px // w, px % w
+        target = images[fi, rows, cols].to(device).float() / 255.0
+        X = poses(fi.to(device))
+        if pose_opt is None:
+            X = X.detach()
+        o, d, _ = camera_rays(X, intr_s, (cols.float() + 0.5).to(device), (rows.float() + 0.5).to(device))
+        r = field.render_rays(o, d, ("rgb",), return_samples=True)
+        rgb = r["rgb"] + (1 - r["accumulation"])[:, None] * torch.sigmoid(field.background)
+        ray_idx, t, weights, delta = r["samples"]
+        loss = torch.mean((rgb - target) ** 2)
+        if cfg.distortion_weight > 0:
+            loss = loss + cfg.distortion_weight * distortion_loss(weights, t, delta, ray_idx, len(o), diag)
+        opt.zero_grad(set_to_none=True)
+        if pose_opt is not None:
+            pose_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if pose_opt is not None:
+            pose_opt.step()
+        psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
+        bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}")
+        if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
+            buf = io.BytesIO()
+            torch.save({"step": step + 1, "field": field.state_dict(), "poses": poses.state_dict(),
+                        "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
+            atomic_write_bytes(ckpt, buf.getvalue())
+    if steps > 0:
+        field.update_occupancy(cfg.occupancy_alpha)
+    if features is not None and cfg.feature_steps > 0:
+        _distill_features(field, dataset, frames, features, poses, cfg, device, progress, seed)
+    if ckpt is not None and ckpt.is_file():
+        ckpt.unlink()
+    return field
+
+
+def _distill_features(field: NerfField, dataset: ScanDataset, frames: list[int], features: FeatureMaps,
+                      poses: PoseRefinement, cfg: NerfConfig, device: torch.device, progress: bool,
+                      seed: int) -> None:
+    """Stage 2: the teacher at patch resolution, geometry frozen, one ray per feature cell."""
+    rays = feature_rays(dataset, frames, features, with_depth=False)
+    if cfg.pose_refinement:  # re-cast the rays from the refined poses
+        u, v = features.pixel_centres()
+        n_cells = u.size
+        fi = torch.arange(len(frames)).repeat_interleave(n_cells)
+        uu = torch.as_tensor(np.tile(u.reshape(-1), len(frames)), dtype=torch.float32)
+        vv = torch.as_tensor(np.tile(v.reshape(-1), len(frames)), dtype=torch.float32)
+        with torch.no_grad():
+            o, d, _ = camera_rays(poses(fi.to(device)).cpu(), dataset.intrinsics, uu, vv)
+        rays.origins, rays.dirs = o.contiguous(), d.contiguous()
+    for p in field.parameters():
+        p.requires_grad_(False)
+    pts, kept = surface_samples(field, rays, cfg.samples_per_feature_ray)
+    for p in field.feature_head.parameters():
+        p.requires_grad_(True)
+    distill(list(field.feature_head.parameters()), [DistillTerm("feature", pts, kept.targets, field.feature)],
+            cfg.feature_steps, cfg.feature_rays_per_batch, cfg.lr, device, progress, desc="nerf features",
+            seed=seed)
