@@ -102,7 +102,7 @@ class Preprocessing:
 
 
 def images_to_tensor(images: np.ndarray | torch.Tensor, device: str | torch.device) -> torch.Tensor:
-    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32 in [0, 1] on ``device``."""
+    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) uint8 on ``device`` (channels-last memory)."""
     x = torch.as_tensor(images)
     if x.ndim == 3:
         x = x[None]
@@ -110,20 +110,24 @@ def images_to_tensor(images: np.ndarray | torch.Tensor, device: str | torch.devi
         raise ValueError(f"expected (B, H, W, 3) RGB images, got shape {tuple(x.shape)}")
     if x.dtype != torch.uint8:
         raise ValueError(f"expected uint8 images, got {x.dtype}")
-    return x.to(device, non_blocking=True).permute(0, 3, 1, 2).float().div_(255.0)
+    return x.to(device, non_blocking=True).permute(0, 3, 1, 2)
 
 
 def preprocess(images: torch.Tensor, prep: Preprocessing) -> torch.Tensor:
     """Resizes (shorter side, bicubic, antialiased, no centre crop) and normalises.
 
-    ``images``: (B, 3, H, W) float in [0, 1]. Returns (B, 3, h, w) float32,
-    contiguous in channels-last memory order (faster convolutions on CPU).
+    ``images``: (B, 3, H, W) uint8, or float in [0, 1]. On CPU uint8 images
+    are resized in uint8 (as PIL does in CLIP's own preprocessing; ~30x faster
+    than in float). Returns (B, 3, h, w) float32 in channels-last memory order.
     """
     _, _, height, width = images.shape
     w, h = prep.resized_size(width, height)
     x = images
+    if x.dtype == torch.uint8 and x.device.type != "cpu":
+        x = x.float().div_(255.0)
     if (w, h) != (width, height):
-        x = F.interpolate(x, size=(h, w), mode="bicubic", align_corners=False, antialias=True).clamp_(0.0, 1.0)
+        x = F.interpolate(x, size=(h, w), mode="bicubic", align_corners=False, antialias=True)
+    x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.clamp(0.0, 1.0)
     if prep.mean is not None:
         mean = torch.tensor(prep.mean, device=x.device, dtype=x.dtype).view(1, 3, 1, 1)
         std = torch.tensor(prep.std, device=x.device, dtype=x.dtype).view(1, 3, 1, 1)
