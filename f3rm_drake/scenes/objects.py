@@ -331,7 +331,7 @@ def make_spoon(rng: np.random.Generator) -> SceneObject:
     handle_len = length - 2 * bowl_r[0]
     desc = f"a {color} {material} spoon"
     head = ellipsoid(bowl_r, (0.5 * handle_len + bowl_r[0] * 0.85, 0, bowl_r[2]))
-    handle = box((handle_len, 0.012, 0.004), (0, 0, 0.004))
+    handle = box((handle_len, 0.012, 0.004), (0, 0, 0.002))  # flat on the table, like the bowl
     parts = [Part("handle", f"the handle of {desc}", "spoon handle", handle.mesh(), **look(color, material),
                   collision=[handle]),
              Part("head", desc, "spoon", head.mesh(), **look(color, material), collision=[head])]
@@ -347,6 +347,8 @@ PEG_CLEARANCE = 0.003
 #: Racks stand at the back of the workspace, long side across it, so they do not block
 #: the way to the cup.
 RACK_REGION = ((0.58, -0.2), (0.68, 0.2))
+#: Boxes in a cup wall ring.
+CUP_WALL_PIECES = 16
 #: Cups stand in front of the rack, not so close to the robot that a level grasp folds the arm.
 CUP_REGION = ((0.45, -0.28), (0.55, 0.28))
 #: A raised base (a stand), so a cup hung on a peg is held high enough to reach level.
@@ -370,10 +372,10 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
     body_mesh = revolve([[0, 0], [rb, 0], [r_at(zr), zr], [r_at(zr) - t, zr], [rb - t, bottom], [0, bottom], [0, 0]])
     body = Part("body", desc, "cup", body_mesh, **style,
                 collision=[cylinder(rb, bottom, (0, 0, 0.5 * bottom))]
-                + ring_of_boxes(rb - t, rb, bottom, zr, n=16, r_in_top=r_at(zr) - t, r_out_top=r_at(zr)))
+                + ring_of_boxes(rb - t, rb, bottom, zr, n=CUP_WALL_PIECES, r_in_top=r_at(zr) - t, r_out_top=r_at(zr)))
     rim_mesh = revolve([[r_at(zr) - t, zr], [r_at(zr), zr], [rt, h], [rt - t, h], [r_at(zr) - t, zr]])
     rim = Part("rim", f"the rim of {desc}", "cup rim", rim_mesh, **style,
-               collision=ring_of_boxes(r_at(zr) - t, r_at(zr), zr, h, n=16, r_in_top=rt - t, r_out_top=rt))
+               collision=ring_of_boxes(r_at(zr) - t, r_at(zr), zr, h, n=CUP_WALL_PIECES, r_in_top=rt - t, r_out_top=rt))
     z_grasp = 0.8 * h  # just below the rim band: high enough for the wrist to clear the table
 
     def task_poses(X_WO):
