@@ -29,7 +29,7 @@ class DemoEditor:
     def __init__(self, meshcat: Meshcat, field, task: str, scene: str, out: str | Path,
                  start: np.ndarray | None = None, voxel: float = 0.0075) -> None:
         from f3rm_drake.commands.view import _cloud
-        from f3rm_drake.fields.inspect import batched, surface_points
+        from f3rm_drake.fields.visualize import batched, surface_points
 
         self.meshcat, self.task, self.scene, self.out = meshcat, task, str(scene), Path(out)
         pts = surface_points(field, voxel)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -16,7 +15,9 @@ from f3rm_drake.grasping import (
 )
 from f3rm_drake.grasping.gripper import hand_collision_points, hand_meshes
 from f3rm_drake.grasping.poses import rotation_angle_deg
-from f3rm_drake.grasping.synthetic import BlobField, mug_blobs, mug_handle_grasp, random_unit_features
+from f3rm_drake.grasping.synthetic import (
+    BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
+)
 
 WS = ((0.2, -0.2, 0.005), (0.6, 0.2, 0.2))
 DIM = 32
@@ -120,25 +121,7 @@ def test_hand_voxels_match_the_box_fallback():
     assert len(pts_mesh) > 500 and len(pts_box) > 500
 
 
-class FakeTextEncoder:
-    """Known phrases -> known unit vectors; anything else -> a hash-seeded random unit vector."""
-
-    def __init__(self, known: dict[str, np.ndarray]) -> None:
-        self.known = known
-
-    def __call__(self, texts: list[str]) -> torch.Tensor:
-        out = []
-        for t in texts:
-            if t in self.known:
-                out.append(self.known[t])
-            else:
-                seed = int(hashlib.sha1(t.encode()).hexdigest()[:8], 16)
-                out.append(random_unit_features(1, DIM, seed)[0])
-        v = torch.as_tensor(np.stack(out), dtype=torch.float32)
-        return v / v.norm(dim=1, keepdim=True)
-
-
-ENCODER = FakeTextEncoder({"the mug handle": HANDLE, "the mug body": BODY})
+ENCODER = LookupTextEncoder({"the mug handle": HANDLE, "the mug body": BODY}, DIM)
 
 
 def test_retrieval_and_language_guided_inference(handle_task, body_task):

@@ -33,7 +33,7 @@ def write_grasp_html(field, result, path: Path, voxel_size: float = 0.0075) -> N
     from pydrake.math import RigidTransform
 
     from f3rm_drake.commands.view import _cloud
-    from f3rm_drake.fields.inspect import heatmap_colors
+    from f3rm_drake.fields.visualize import heatmap_colors
     from f3rm_drake.grasping.gripper import hand_display_mesh
     from f3rm_drake.io import atomic_write_bytes
 

@@ -9,6 +9,8 @@ interpolation, which costs what a fusion field costs.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import torch
 
@@ -159,3 +161,20 @@ def mug_handle_grasp() -> np.ndarray:
     X[:3, :3] = np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]])  # G z = -O x, G y = O y
     X[:3, 3] = [0.035 + 0.04, 0.0, 0.04]
     return X
+
+
+class LookupTextEncoder:
+    """A deterministic stand-in text encoder: known phrases -> given vectors, others -> hash-seeded random.
+
+    Returns L2-normalised (n, D) float32 embeddings like ``teachers.get_text_encoder``.
+    """
+
+    def __init__(self, known: dict[str, np.ndarray], dim: int) -> None:
+        self.known, self.feature_dim = known, dim
+
+    def __call__(self, texts: list[str]) -> torch.Tensor:
+        out = [self.known[t] if t in self.known else
+               random_unit_features(1, self.feature_dim, int(hashlib.sha1(t.encode()).hexdigest()[:8], 16))[0]
+               for t in texts]
+        v = torch.as_tensor(np.stack(out), dtype=torch.float32)
+        return v / v.norm(dim=1, keepdim=True)
