@@ -223,11 +223,15 @@ def test_cup_grasp_pinches_the_wall_and_place_poses_hang_the_cup_on_a_peg(scenes
     cup, rack = _target(truth, "cup"), _target(truth, "drying rack")
     X_WC = np.array(cup["X_WO"])
     X_grasp = np.array(cup["task_poses"]["cup_grasp"][0])
-    radius = cup["dimensions"]["radius"]
+    dims = cup["dimensions"]
+    radius = dims["bottom_radius"] + (dims["radius"] - dims["bottom_radius"]) * dims["grasp_height"] / dims["height"]
+    half_chord = np.sqrt(radius ** 2 - dims["grasp_offset"] ** 2)
     assert abs(X_grasp[2, 2]) < 1e-6  # approach horizontal
+    axis_to_G = X_grasp[:3, 3] - (X_WC[:3, 3] + X_WC[:3, 2] * dims["grasp_height"])
+    assert abs(axis_to_G @ X_grasp[:3, 2] + dims["grasp_offset"]) < 1e-6  # short of the axis
     for sign in (1, -1):  # both fingertips on the wall
-        tip = X_grasp[:3, 3] + sign * X_grasp[:3, 1] * radius
-        assert abs(_part_distance(sim, truth, cup["name"], "body", tip)) < 0.004
+        tip = X_grasp[:3, 3] + sign * X_grasp[:3, 1] * half_chord
+        assert abs(_part_distance(sim, truth, cup["name"], "body", tip)) < 0.002
     assert rack["holds"] == cup["name"] and len(rack["task_poses"]["cup_on_rack"]) >= 8
     for X_place in map(np.array, rack["task_poses"]["cup_on_rack"][::4]):
         X_WC_place = X_place @ np.linalg.inv(X_grasp) @ X_WC  # the held cup moves with the gripper

@@ -347,6 +347,8 @@ PEG_CLEARANCE = 0.003
 #: Racks stand at the back of the workspace, long side across it, so they do not block
 #: the way to the cup.
 RACK_REGION = ((0.58, -0.2), (0.68, 0.2))
+#: How far short of the cup axis (along the approach) the side grasp pinches.
+CUP_GRASP_OFFSET = 0.012
 #: Boxes in a cup wall ring.
 CUP_WALL_PIECES = 16
 #: Cups stand in front of the rack, not so close to the robot that a level grasp folds the arm.
@@ -381,12 +383,14 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
     def task_poses(X_WO):
         R, o = X_WO[:3, :3], X_WO[:3, 3]
         p_W = o + R @ np.array([0, 0, z_grasp])
-        toward = _horizontal(p_W)  # approach from the robot's side, level, then yawed / tilted down
+        toward = _horizontal(p_W)  # approach from the robot's side, yawed, level or tilted down
         poses = []
-        for yaw, tilt in ((0, 0), (30, 0), (-30, 0), (90, 20), (-90, 20), (0, 50)):
+        for yaw, tilt in ((30, 0), (-30, 0), (0, 0), (90, 20), (-90, 20), (0, 50)):  # first: most often reachable
             level = rot_z(np.deg2rad(yaw)) @ toward
             approach = np.cos(np.deg2rad(tilt)) * level + np.sin(np.deg2rad(tilt)) * DOWN
-            poses.append(gripper_pose(approach, np.cross(UP, level), p_W))
+            # The pads pinch a chord short of the axis: the palm (5 cm collision spheres
+            # reaching 2.3 cm behind G) then clears the near wall.
+            poses.append(gripper_pose(approach, np.cross(UP, level), p_W - CUP_GRASP_OFFSET * approach))
         return {"cup_grasp": poses}
 
     return SceneObject("cup", desc, {"color": p["color"], "material": p["material"],
@@ -394,7 +398,7 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
                        region=CUP_REGION,
                        frames_O={"rim_center": transform(None, (0, 0, h))}, task_poses=task_poses,
                        dims={"radius": rt, "bottom_radius": rb, "height": h, "wall": t, "bottom": bottom,
-                             "grasp_height": z_grasp})
+                             "grasp_height": z_grasp, "grasp_offset": CUP_GRASP_OFFSET})
 
 
 def make_rack(rng: np.random.Generator, demo: int | None = None, min_peg_height: float = 0.1) -> SceneObject:
