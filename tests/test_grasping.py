@@ -218,3 +218,22 @@ def test_task_and_grasp_commands(monkeypatch, tmp_path, handle_task):
     assert (tmp_path / "g.html").stat().st_size > 10000
     assert main(["grasp", "--scene", str(tmp_path / "test_scene"), "--query", " ", "--tasks", str(tmp_path / "tasks"),
                  "--out", str(tmp_path / "g2.json")]) == 2  # empty query: a clear error, not a crash
+
+
+def test_feature_cache_matches_exact_field_costs(handle_task):
+    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
+
+    field = mug_field(TEST_POSE)
+    pipe = _Pipeline(field, InferenceConfig(**FAST))
+    pipe.occupied_voxels()
+    Z = torch.as_tensor(handle_task.embedding(0.0075))
+    qp = torch.as_tensor(handle_task.query_points)
+    X = TEST_POSE @ mug_handle_grasp()
+    t = torch.as_tensor(X[:3, 3], dtype=torch.float32)[None] + torch.tensor([[0.0, 0.0, 0.0], [0.004, -0.003, 0.002],
+                                                                             [0.02, 0.0, 0.0]])
+    R = torch.as_tensor(X[:3, :3], dtype=torch.float32).expand(3, 3, 3)
+    cached = pipe.evaluate(t, R, torch.zeros_like(t), qp, _pose_cost(Z, pipe.build_cache(Z)), backward=False)
+    pipe.cache = None
+    exact = pipe.evaluate(t, R, torch.zeros_like(t), qp, _pose_cost(Z, None), backward=False)
+    assert exact[0] < -0.95 and exact[2] > exact[0] + 0.05  # the right pose is best, 2 cm off is worse
+    np.testing.assert_allclose(cached.numpy(), exact.numpy(), atol=0.03)
