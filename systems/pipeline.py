@@ -1,5 +1,8 @@
 """The whole pipeline, stage by stage: scene -> scan -> teacher features ->
-feature field -> task from demos -> grasp inference -> execution.
+feature field -> task from demos -> grasp inference -> execution; and the
+same as one Drake Diagram (``build_pipeline_diagram``: Scanner ->
+TeacherSystem -> FeatureFieldLearner -> GraspSelector -> GraspExecutor,
+whose Panda station holds the plant, SceneGraph, controllers and Meshcat).
 
 Each stage reuses what is already on disk (a scan directory, its feature
 cache, a field scene directory), so an evaluation sweep scans and learns
@@ -16,6 +19,9 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantValueSource
 
 from f3rm_drake.systems.execution import ExecutionConfig, TrialOutcome, execute_grasp
 
@@ -140,3 +146,118 @@ def execute(scan_dir: Path, result, task: str, config: PipelineConfig, times: St
     times.add("planning", outcome.timings.get("planning", 0.0))
     times.add("execution", outcome.timings.get("execution", 0.0) + outcome.timings.get("place", 0.0))
     return outcome
+
+
+# -- the pipeline as one Diagram ------------------------------------------------------
+class Scanner(LeafSystem):
+    """Output ``scan`` (abstract path): the selfie-stick scan of ``scene_dir`` into ``out``
+    (``systems.scan.run_scan``, made on first evaluation, reused when on disk)."""
+
+    def __init__(self, scene_dir: str | Path, out: str | Path, config: PipelineConfig, times: StageTimes):
+        super().__init__()
+        self._args = (Path(scene_dir), Path(out), config, times)
+        self.DeclareAbstractOutputPort("scan", lambda: AbstractValue.Make(object()), self._calc,
+                                       prerequisites_of_calc={self.nothing_ticket()})
+
+    def _calc(self, context, output) -> None:
+        output.set_value(scan_scene(*self._args))
+
+
+class AfterFeatures(LeafSystem):
+    """Passes ``scan`` on once ``features`` are computed, so the field learner reads the cache."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        scan = self.DeclareAbstractInputPort("scan", AbstractValue.Make(object()))
+        features = self.DeclareAbstractInputPort("features", AbstractValue.Make(object()))
+        self.DeclareAbstractOutputPort("scan", lambda: AbstractValue.Make(object()), self._calc,
+                                       prerequisites_of_calc={scan.ticket(), features.ticket()})
+
+    def _calc(self, context, output) -> None:
+        self.get_input_port(1).Eval(context)
+        output.set_value(self.get_input_port(0).Eval(context))
+
+
+class GraspExecutor(LeafSystem):
+    """Inputs ``scan`` and ``grasps`` (GraspResult); output ``outcome`` (TrialOutcome):
+    plans and simulates the trial on the Panda station (its own plant + SceneGraph,
+    controllers and Meshcat visualiser, built in the scene's current state)."""
+
+    def __init__(self, task: str | None, config: PipelineConfig, times: StageTimes, target: str | None = None,
+                 meshcat=None) -> None:
+        super().__init__()
+        self._task, self._config, self._times, self._target, self._meshcat = task, config, times, target, meshcat
+        scan = self.DeclareAbstractInputPort("scan", AbstractValue.Make(object()))
+        grasps = self.DeclareAbstractInputPort("grasps", AbstractValue.Make(object()))
+        self.DeclareAbstractOutputPort("outcome", lambda: AbstractValue.Make(object()), self._calc,
+                                       prerequisites_of_calc={scan.ticket(), grasps.ticket()})
+
+    def _calc(self, context, output) -> None:
+        result = self.get_input_port(1).Eval(context)
+        task = self._task or result.task
+        output.set_value(execute(self.get_input_port(0).Eval(context), result, task, self._config, self._times,
+                                 target=self._target, meshcat=self._meshcat))
+
+
+def build_pipeline_diagram(scene_dir: str | Path, scan_out: str | Path, tasks: list, config: PipelineConfig,
+                           times: StageTimes, requests: list[dict]) -> Diagram:
+    """Scanner -> TeacherSystem -> FeatureFieldLearner -> one GraspSelector and
+    GraspExecutor per request.
+
+    A request is ``{"query": str ("" = the first task's demos), "task": str or
+    None (the retrieved one), "target": object name or None, "meshcat": Meshcat
+    or None}``; ``tasks`` (built from demos) feed every selector. Evaluating the
+    exported ``outcome_<i>`` port runs the stages it needs once (Drake caches
+    the scan, features, field and grasps); ``field`` and ``grasps_<i>`` are
+    exported too.
+    """
+    from f3rm_drake.grasping import InferenceConfig
+    from f3rm_drake.systems.field_learner import FeatureFieldLearner
+    from f3rm_drake.systems.grasp_selector import GraspSelector
+    from f3rm_drake.systems.teacher_system import TeacherSystem
+    from f3rm_drake.teachers import get_spec, get_text_encoder
+
+    builder = DiagramBuilder()
+    scanner = builder.AddNamedSystem("scanner", Scanner(scene_dir, scan_out, config, times))
+    scan_port = scanner.get_output_port(0)
+    if get_spec(config.teacher).kind != "field":
+        teacher = builder.AddNamedSystem("teacher", TeacherSystem(config.teacher, device=config.device))
+        gate = builder.AddNamedSystem("after_features", AfterFeatures())
+        builder.Connect(scan_port, teacher.get_input_port(0))
+        builder.Connect(scan_port, gate.get_input_port(0))
+        builder.Connect(teacher.get_output_port(0), gate.get_input_port(1))
+        scan_port = gate.get_output_port(0)
+    field_config = None
+    if config.field == "fusion":
+        from f3rm_drake.fields.fusion import FusionConfig
+
+        field_config = FusionConfig(**config.fusion)
+    learner = builder.AddNamedSystem("field_learner", FeatureFieldLearner(
+        config.teacher, config.field, device=config.device, steps=config.field_steps, config=field_config,
+        evaluate=False))
+    builder.Connect(scan_port, learner.get_input_port(0))
+    builder.ExportOutput(scanner.get_output_port(0), "scan")
+    builder.ExportOutput(learner.get_output_port(0), "field")
+    tasks_source = builder.AddNamedSystem("tasks", ConstantValueSource(AbstractValue.Make(list(tasks))))
+    encoder = None
+    for i, request in enumerate(requests):
+        query = request.get("query") or ""
+        if query:
+            encoder = encoder or get_text_encoder(config.teacher, device=config.device)
+            selector = GraspSelector(InferenceConfig.language(device=config.device, **config.language), encoder)
+        else:
+            selector = GraspSelector(InferenceConfig(device=config.device, **config.inference))
+        selector = builder.AddNamedSystem(f"grasp_selector_{i}", selector)
+        query_source = builder.AddNamedSystem(f"query_{i}", ConstantValueSource(AbstractValue.Make(query)))
+        builder.Connect(learner.get_output_port(0), selector.GetInputPort("field"))
+        builder.Connect(tasks_source.get_output_port(0), selector.GetInputPort("tasks"))
+        builder.Connect(query_source.get_output_port(0), selector.GetInputPort("query"))
+        executor = builder.AddNamedSystem(f"grasp_executor_{i}", GraspExecutor(
+            request.get("task"), config, times, request.get("target"), request.get("meshcat")))
+        builder.Connect(scan_port, executor.get_input_port(0))
+        builder.Connect(selector.GetOutputPort("grasps"), executor.get_input_port(1))
+        builder.ExportOutput(selector.GetOutputPort("grasps"), f"grasps_{i}")
+        builder.ExportOutput(executor.get_output_port(0), f"outcome_{i}")
+    diagram = builder.Build()
+    diagram.set_name("f3rm_pipeline")
+    return diagram

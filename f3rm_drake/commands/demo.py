@@ -30,57 +30,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from f3rm_drake.io import atomic_write_json
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    from f3rm_drake.io import atomic_write_bytes, atomic_write_json
     from f3rm_drake.scenes import generate_scene
-    from f3rm_drake.systems.pipeline import (
-        PipelineConfig,
-        StageTimes,
-        demo_task,
-        infer_demo_grasps,
-        infer_text_grasps,
-        learn_field,
-        scan_scene,
-    )
+    from f3rm_drake.systems.execution import TrialScene
+    from f3rm_drake.systems.pipeline import PipelineConfig, StageTimes, build_pipeline_diagram, demo_task, scan_scene
 
     t_start = time.perf_counter()
     out: Path = args.out
     config = PipelineConfig(teacher=args.teacher, views=args.views, width=args.width, height=args.height,
                             device=args.device, progress=True)
     times = StageTimes()
-    family = args.task
-    print(f"[demo] scenes: {family} test seed {args.seed} and demo seed {args.seed}", flush=True)
-    test_scene = generate_scene(family, seed=args.seed, out_dir=out / "scenes" / "test")
-    demo_scene = generate_scene(family, seed=args.seed, role="demo", out_dir=out / "scenes" / "demo")
-    print("[demo] scanning", flush=True)
-    test_scan = scan_scene(test_scene, out / "scans" / "test", config, times)
+    print(f"[demo] scenes: {args.task} test seed {args.seed} and its demo scene", flush=True)
+    test_scene = _scene(generate_scene, args.task, args.seed, "test", out / "scenes" / "test")
+    demo_scene = _scene(generate_scene, args.task, args.seed, "demo", out / "scenes" / "demo")
+    print("[demo] demo scene: scan, features, field, tasks from its ground-truth poses", flush=True)
     demo_scan = scan_scene(demo_scene, out / "scans" / "demo", config, times)
-    print("[demo] teacher features and fields", flush=True)
-    field = learn_field(test_scan, config, times)
-    tasks = {args.task: demo_task(args.task, [demo_scan], config, times)}
-    if args.task in ("mug_lip", "mug_handle"):  # both mug tasks for text retrieval
-        other = "mug_lip" if args.task == "mug_handle" else "mug_handle"
-        tasks[other] = demo_task(other, [demo_scan], config, times)
-
-    from f3rm_drake.systems.execution import TrialScene
-
-    scene = TrialScene.from_directory(test_scan)
-    target = scene.target(args.task)
-    query = args.query or scene.object(target)["description"]
+    names = [args.task] + [t for t in ("mug_lip", "mug_handle") if args.task in ("mug_lip", "mug_handle")
+                           and t != args.task]
+    tasks = [demo_task(t, [demo_scan], config, times) for t in names]
+    truth = TrialScene.from_directory(test_scene)
+    target = truth.target(args.task)
+    query = args.query or truth.object(target)["description"]
+    meshcats = [Meshcat(MeshcatParams(host="localhost", port=0)) for _ in range(2)]
+    requests = [{"query": "", "task": args.task, "target": target, "meshcat": meshcats[0]},
+                {"query": query, "task": None, "target": target, "meshcat": meshcats[1]}]
+    print("[demo] test scene: the pipeline Diagram (scanner -> teacher -> field learner -> grasp selector "
+          "-> grasp executor)", flush=True)
+    diagram = build_pipeline_diagram(test_scene, out / "scans" / "test", tasks, config, times, requests)
+    context = diagram.CreateDefaultContext()
+    diagram.GetOutputPort("scan").Eval(context)
+    with times.timer("field"):  # teacher features + field (the learner's systems)
+        diagram.GetOutputPort("field").Eval(context)
     rows = []
-    print(f"[demo] inferring grasps for task {args.task!r}", flush=True)
-    by_demo = infer_demo_grasps(field, tasks[args.task], config, times)
-    by_demo.save(out / "grasps_task.json")
-    print(f"[demo] inferring grasps for the query {query!r}", flush=True)
-    by_text = infer_text_grasps(field, list(tasks.values()), query, config, times)
-    by_text.save(out / "grasps_text.json")
-    for name, result, task, html in (("demo task", by_demo, args.task, out / "demo_task.html"),
-                                     ("text query", by_text, by_text.task or args.task, out / "demo_text.html")):
-        print(f"[demo] executing the {name} ({task}, {len(result.grasps)} ranked poses)", flush=True)
-        outcome = _execute_with_html(test_scan, result, task, config, times, target, html)
-        rows.append({"run": name, "task": task, "query": query if name == "text query" else "",
-                     "success": outcome.success, "reason": outcome.reason,
-                     "executed_rank": outcome.executed_index, "touched_parts": outcome.touched_parts,
-                     "outcome": outcome.to_json()})
+    for i, (name, html) in enumerate((("demo task", out / "demo_task.html"), ("text query", out / "demo_text.html"))):
+        with times.timer("inference"):
+            result = diagram.GetOutputPort(f"grasps_{i}").Eval(context)
+        result.save(out / f"grasps_{'task' if i == 0 else 'text'}.json")
+        print(f"[demo] executing the {name} ({result.task}, {len(result.grasps)} ranked poses"
+              f"{', ' + result.reason if result.reason else ''})", flush=True)
+        outcome = diagram.GetOutputPort(f"outcome_{i}").Eval(context)
+        atomic_write_bytes(html, meshcats[i].StaticHtml().encode())
+        rows.append({"run": name, "task": outcome.task, "query": query if i else "", "success": outcome.success,
+                     "reason": outcome.reason, "executed_rank": outcome.executed_index,
+                     "touched_parts": outcome.touched_parts, "outcome": outcome.to_json()})
     total = time.perf_counter() - t_start
     atomic_write_json(out / "outcomes.json", {"format": "f3rm-drake-demo", "version": 1, "runs": rows,
                                               "stage_seconds": dict(times), "total_seconds": total})
@@ -93,13 +87,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _execute_with_html(scan, result, task, config, times, target, html):
-    from pydrake.geometry import Meshcat, MeshcatParams
-
-    from f3rm_drake.io import atomic_write_bytes
-    from f3rm_drake.systems.pipeline import execute
-
-    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
-    outcome = execute(scan, result, task, config, times, target=target, meshcat=meshcat)
-    atomic_write_bytes(html, meshcat.StaticHtml().encode())
-    return outcome
+def _scene(generate_scene, family: str, seed: int, role: str, path: Path) -> Path:
+    """The scene at ``path`` (generated unless it is there already)."""
+    return path if (path / "scene.json").is_file() else generate_scene(family, seed=seed, role=role, out_dir=path)
