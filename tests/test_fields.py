@@ -221,3 +221,83 @@ def test_inconsistent_inputs_fail_before_training(scan, features, tmp_path, monk
         train_field(scan, fewer, "fusion", progress=False)
     with pytest.raises(ValueError, match="unknown field kind"):
         train_field(scan, features, "voxels", progress=False)
+
+
+TINY_NERF = dict(density_grid=HashEncodingConfig(8, 2, 14, 8, 128), hidden_dim=32,
+                 feature_head=HeadConfig(HashEncodingConfig(6, 4, 14, 16, 64), num_frequencies=4),
+                 rays_per_batch=256, feature_rays_per_batch=256, render_samples=64, occupancy_resolution=16,
+                 warmup_steps=16, occupancy_every=8, max_image_width=40)
+#: Stated CPU target for the tiny scene (40x22 px RGB, 10 training views).
+NERF_STEPS, NERF_MIN_PSNR, NERF_MIN_GAIN = 60, 15.5, 2.0
+
+
+def test_nerf_reaches_stated_psnr_on_cpu(scan, features):
+    from f3rm_drake.fields.nerf import NerfConfig
+
+    untrained = train_field(scan, "density", "nerf", config=NerfConfig(**TINY_NERF, steps=0), progress=False)
+    cfg = NerfConfig(**TINY_NERF, steps=NERF_STEPS, feature_steps=20)
+    field = train_field(scan, features, "nerf", config=cfg, progress=False)
+    m = field.metrics
+    assert m["psnr"] >= NERF_MIN_PSNR, m
+    assert m["psnr"] >= untrained.metrics["psnr"] + NERF_MIN_GAIN, (m, untrained.metrics)
+    assert field.feature(field.bounds.mean(0, keepdim=True)).shape == (1, FEATURE_DIM)
+
+
+def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
+    import f3rm_drake.fields.nerf as nerf
+
+    cfg = nerf.NerfConfig(**{**TINY_NERF, "rays_per_batch": 64}, steps=8, feature_steps=0, checkpoint_every=4)
+    calls = {"n": 0}
+    real = nerf.distortion_loss
+
+    def crash_at_step_6(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt("simulated crash")
+        return real(*a, **k)
+
+    monkeypatch.setattr(nerf, "distortion_loss", crash_at_step_6)
+    out = tmp_path / "scene"
+    with pytest.raises(KeyboardInterrupt):
+        train_field(scan, "density", "nerf", out=out, config=cfg, progress=False, evaluate=False)
+    ckpt = tmp_path / ".scene.checkpoint.pt"
+    assert ckpt.is_file() and not out.exists()
+    calls["n"] = -100
+    train_field(scan, "density", "nerf", out=out, config=cfg, progress=False, evaluate=False, resume=True)
+    assert calls["n"] == -100 + 4  # steps 4..7 only
+    assert not ckpt.exists() and load_field(out).teacher == "density"
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train_field(scan, "density", "nerf", out=tmp_path / "other", config=cfg, progress=False, resume=True)
+
+
+def test_field_learner_trains_once_per_scan(scan, tmp_path):
+    from pydrake.systems.framework import DiagramBuilder
+
+    from f3rm_drake.systems.field_learner import FeatureFieldLearner
+
+    cfg = FusionConfig(**{**SMALL_FUSION.__dict__, "steps": 2})
+    builder = DiagramBuilder()
+    learner = builder.AddSystem(FeatureFieldLearner("rgb", "fusion", config=cfg, evaluate=False))
+    builder.ExportInput(learner.get_input_port(0), "scan")
+    diagram = builder.Build()
+    ctx = diagram.CreateDefaultContext()
+    diagram.get_input_port(0).FixValue(ctx, str(scan))
+    lctx = learner.GetMyContextFromRoot(ctx)
+    f1 = learner.get_output_port(0).Eval(lctx)
+    f2 = learner.get_output_port(0).Eval(lctx)
+    assert f1 is f2 and learner.num_trainings == 1 and f1.feature_dim == 4
+    other = shutil.copytree(scan, tmp_path / "scan2")
+    diagram.get_input_port(0).FixValue(ctx, str(other))
+    f3 = learner.get_output_port(0).Eval(lctx)
+    assert f3 is not f1 and learner.num_trainings == 2
+
+
+def test_train_command_writes_a_scene(scan, tmp_path):
+    from f3rm_drake.cli import main
+
+    out = tmp_path / "scene"
+    assert main(["train", "--data", str(scan), "--teacher", "density", "--field", "fusion", "--out", str(out),
+                 "--steps", "2"]) == 0
+    field = load_field(out)
+    assert field.feature_dim == 1 and json.loads((out / "metrics.json").read_text())["depth_error_median_m"] < 0.003
+    assert main(["train", "--data", str(scan), "--teacher", "density", "--out", str(out)]) == 2  # exists

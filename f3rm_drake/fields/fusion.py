@@ -35,8 +35,8 @@ class FusionConfig:
     surface_width: float = 0.0015
     feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
-    steps: int = 300
-    rays_per_batch: int = 4096
+    steps: int = 200
+    rays_per_batch: int = 2048
     samples_per_ray: int = 2
     color_rays_per_view: int = 4096
     lr: float = 1e-2
