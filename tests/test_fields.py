@@ -301,3 +301,9 @@ def test_train_command_writes_a_scene(scan, tmp_path):
     field = load_field(out)
     assert field.feature_dim == 1 and json.loads((out / "metrics.json").read_text())["depth_error_median_m"] < 0.003
     assert main(["train", "--data", str(scan), "--teacher", "density", "--out", str(out)]) == 2  # exists
+
+
+def test_fusion_recovers_depth_of_a_drake_scan(tiny_scan):
+    cfg = FusionConfig(**{**SMALL_FUSION.__dict__, "steps": 2})
+    field = train_field(tiny_scan, "density", "fusion", config=cfg, progress=False)
+    assert field.metrics["depth_error_median_m"] < 0.005, field.metrics

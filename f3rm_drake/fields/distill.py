@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch._dynamo  # noqa: F401  (torch.optim imports it lazily; importing it after Drake's VTK segfaults)
 from tqdm import tqdm
 
 from f3rm_drake.data.scan import ScanDataset
@@ -140,12 +141,10 @@ class DistillTerm:
 
 
 def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
-    """Adam as in nerfstudio (eps 1e-15), fused where the device supports it."""
+    """Adam as in nerfstudio (eps 1e-15); fused on CUDA (fused CPU Adam can crash after Drake/VTK loads)."""
     params = [p for p in params if p.requires_grad]
-    try:
-        return torch.optim.Adam(params, lr=lr, eps=1e-15, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=lr, eps=1e-15)
+    fused = bool(params) and all(p.is_cuda for p in params)
+    return torch.optim.Adam(params, lr=lr, eps=1e-15, fused=fused or None)
 
 
 def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, lr: float,
