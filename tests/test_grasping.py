@@ -237,3 +237,25 @@ def test_feature_cache_matches_exact_field_costs(handle_task):
     exact = pipe.evaluate(t, R, torch.zeros_like(t), qp, _pose_cost(Z, None), backward=False)
     assert exact[0] < -0.95 and exact[2] > exact[0] + 0.05  # the right pose is best, 2 cm off is worse
     np.testing.assert_allclose(cached.numpy(), exact.numpy(), atol=0.03)
+
+
+def test_retrieval_with_the_sim_oracle_text_encoder(body_task):
+    from f3rm_drake.teachers import get_text_encoder
+
+    try:
+        enc = get_text_encoder("sim-oracle")
+    except (ImportError, OSError, RuntimeError) as e:  # the offline MiniLM model is missing
+        pytest.skip(f"sim-oracle text encoder unavailable: {e}")
+    body, handle = enc(["a red ceramic mug", "the handle of a red ceramic mug"]).numpy()
+
+    def field(*X_WOs):
+        parts = [mug_blobs(X, body, handle) for X in X_WOs]
+        return BlobField(*(np.concatenate([p[i] for p in parts]) for i in range(3)), bounds=WS, teacher="sim-oracle")
+
+    demo_field = field(*DEMO_POSES)
+    tasks = [make_task(t.name, t.demos, demo_field, workspace=WS) for t in (body_task,)]
+    tasks.append(make_task("mug_handle", [Demo("mug_handle", "d", X @ mug_handle_grasp()) for X in DEMO_POSES],
+                           demo_field, workspace=WS))
+    for query, expected in [("the mug handle", "mug_handle"), ("pick up the mug by its handle", "mug_handle"),
+                            ("a red mug", "mug_lip")]:
+        assert retrieve_task(tasks, enc([query])[0], 0.0075)[0].name == expected, query

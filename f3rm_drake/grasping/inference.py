@@ -61,12 +61,12 @@ class InferenceConfig:
     alpha_free: float = 0.1
     similarity_keep_fraction: float = 0.2
     rotations_per_voxel: int = 8
-    max_poses: int = 512
+    max_poses: int = 256
     steps: int = 50
     lr: float = 5e-3
     prune_after: int = 10
     keep_fraction: float = 0.975
-    min_poses: int = 128
+    min_poses: int = 64
     collision_alpha: float = 0.2
     collision_max_points: int = 10
     collision_include_fingers: bool = True
@@ -87,7 +87,7 @@ class InferenceConfig:
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
         """The paper's language-guided defaults: 200 Adam steps at lr 2e-3."""
-        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 256, "min_poses": 64, **overrides})
+        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 128, "min_poses": 32, **overrides})
 
 
 @dataclasses.dataclass
