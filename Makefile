@@ -6,7 +6,10 @@ PY := $(VENV)/bin/python
 F3RM_DRAKE_MODELS ?= $(wildcard $(abspath $(CURDIR)/../shared/drake_models))
 export F3RM_DRAKE_MODELS
 
-.PHONY: env test demo bench clean
+# Run apt-get as root, or through sudo for other users.
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: env system-deps test demo bench clean
 
 env: $(VENV)/.installed
 
@@ -14,7 +17,16 @@ $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
 	$(PY) -m pip install -e '.[dev]'
+	$(PY) -c "import open3d, pydrake.all" 2>/dev/null || $(MAKE) --no-print-directory system-deps
+	$(PY) -c "import open3d, pydrake.all"
 	touch $@
+
+# Debian libraries the wheels load at run time: open3d needs libusb, Drake's VTK
+# renderer needs EGL + Mesa (software rendering when there is no GPU).
+system-deps:
+	@command -v apt-get >/dev/null || { echo "install libusb-1.0 and Mesa EGL/GL with your package manager"; exit 1; }
+	$(SUDO) apt-get update -qq
+	$(SUDO) apt-get install -y -qq --no-install-recommends libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgomp1
 
 test: env
 	$(PY) -m pytest -q
