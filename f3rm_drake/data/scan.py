@@ -178,33 +178,28 @@ class ScanDataset:
 
     def load_image(self, i: int) -> np.ndarray:
         """RGB image ``i`` as (H, W, 3) uint8."""
-        img = cv2.imread(str(self.frames[i].image_path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise ValueError(f"cannot read image {self.frames[i].image_path}")
-        self._check_size(img, self.frames[i].image_path)
+        img = self._read(self.frames[i].image_path, cv2.IMREAD_COLOR, "image")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def load_depth(self, i: int) -> np.ndarray:
         """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return."""
-        path = self.frames[i].depth_path
-        if path is None:
+        if self.frames[i].depth_path is None:
             raise ValueError(f"scan {self.root} has no depth for frame {i}")
-        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if d is None:
-            raise ValueError(f"cannot read depth {path}")
-        self._check_size(d, path)
-        return d.astype(np.float32) * self.depth_scale
+        return self._read(self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth").astype(np.float32) * self.depth_scale
 
     def load_labels(self, i: int) -> np.ndarray:
         """Label image ``i`` as (H, W) int32 ids (see ``ground_truth['labels']``)."""
-        path = self.frames[i].label_path
-        if path is None:
+        if self.frames[i].label_path is None:
             raise ValueError(f"scan {self.root} has no label images")
-        lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if lab is None:
-            raise ValueError(f"cannot read labels {path}")
-        self._check_size(lab, path)
-        return lab.astype(np.int32)
+        return self._read(self.frames[i].label_path, cv2.IMREAD_UNCHANGED, "labels").astype(np.int32)
+
+    def _read(self, path: Path, flags: int, what: str) -> np.ndarray:
+        """Reads one image file of this scan, checking it decodes and has the scan's size."""
+        img = cv2.imread(str(path), flags)
+        if img is None:
+            raise ValueError(f"cannot read {what} {path}")
+        self._check_size(img, path)
+        return img
 
     def validate_images(self) -> None:
         """Reads every image once and fails with a clear message on a size mismatch."""
