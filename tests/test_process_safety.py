@@ -1,0 +1,26 @@
+"""A process that renders with Drake's VTK and then trains with torch must not crash.
+
+On GPU-less machines VTK renders through Mesa's LLVM; a later first import of
+``torch._dynamo`` (triton) segfaulted the process (it crashed ``make demo``).
+Run in a subprocess, since the failure mode is a segfault.
+"""
+
+import subprocess
+import sys
+import textwrap
+
+
+def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
+    script = textwrap.dedent(f"""
+        from f3rm_drake.scenes import generate_scene
+        from f3rm_drake.systems.scan import run_scan
+        scene = generate_scene("mug_lip", seed=0, num_distractors=0, out_dir={str(tmp_path / "scene")!r})
+        run_scan(scene, {str(tmp_path / "scan")!r}, views=2, width=64, height=36, progress=False)
+        import torch
+        import f3rm_drake.grasping, f3rm_drake.fields
+        torch.optim.Adam([torch.zeros(3, requires_grad=True)]).step()
+        print("survived")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-2000:]}"
+    assert "survived" in proc.stdout
