@@ -22,9 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--query", default=None,
                         help="text query (default: the description of the scene's mug)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
-    parser.add_argument("--views", type=int, default=20, help="scan views (default: %(default)s)")
-    parser.add_argument("--width", type=int, default=320, help="scan image width (default: %(default)s)")
-    parser.add_argument("--height", type=int, default=180, help="scan image height (default: %(default)s)")
+    parser.add_argument("--views", type=int, default=30, help="scan views (default: %(default)s)")
+    parser.add_argument("--width", type=int, default=640, help="scan image width (default: %(default)s)")
+    parser.add_argument("--height", type=int, default=360, help="scan image height (default: %(default)s)")
     parser.add_argument("--teacher", default="sim-oracle", help="teacher (default: %(default)s)")
     parser.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
 
