@@ -37,13 +37,6 @@ def opengl_to_opencv(X_WC_gl: np.ndarray) -> np.ndarray:
     return np.asarray(X_WC_gl, dtype=float) @ _GL_FROM_CV
 
 
-def X_HandGripper() -> np.ndarray:
-    """4x4 pose of the gripper frame G in the ``panda_hand`` frame."""
-    X = np.eye(4)
-    X[2, 3] = HAND_TO_GRIPPER_OFFSET
-    return X
-
-
 def is_rigid_transform(X: np.ndarray, tol: float = 1e-4) -> bool:
     """True when ``X`` is a finite 4x4 rigid transform (rotation + translation)."""
     X = np.asarray(X, dtype=float)
