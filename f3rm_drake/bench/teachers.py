@@ -7,6 +7,12 @@ Each row times ``--images`` 1280x720 uint8 images after one warm-up batch,
 preprocessing included (resize, normalise, network, fp32 output); ``peak MiB``
 is the process RSS peak during the timed part (CPU) or the CUDA allocator's
 peak (GPU). Models are random-init (speed does not depend on the weights).
+
+``GFLOP/img`` counts the network's matrix products and attention (torch's
+``FlopCounterMode``); ``TFLOPS`` is what the row achieved. The header prints
+this machine's dense GEMM rate at each dtype, and ``bound img/s`` is the rate
+the network would reach if all of its FLOPs ran at that GEMM rate: a target
+above it cannot be met by scheduling alone.
 """
 
 from __future__ import annotations
@@ -20,12 +26,54 @@ import torch
 
 from f3rm_drake.bench.common import PeakMemory, print_table
 
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
 DEFAULT_TEACHERS = ["clip-vit-b16", "clip-vit-l14-336", "dino-vits8", "clip-rn50", "clip-rn50x64"]
 TARGETS_BF16_CPU = {"clip-vit-b16": 5.0, "clip-vit-l14-336": 1.0, "dino-vits8": 2.0}
 
 
+def _register_cpu_attention_flops() -> None:
+    """Teaches ``FlopCounterMode`` the CPU flash-attention kernel (4 * B * H * Nq * Nk * d)."""
+    from torch.utils.flop_counter import register_flop_formula
+
+    op = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    try:
+        @register_flop_formula(op)
+        def _attention_flops(q, k, v, *args, out_shape=None, **kwargs) -> int:
+            b, h, n, d = q
+            return 4 * b * h * n * k[-2] * d
+    except RuntimeError:  # registered already in this process
+        pass
+
+
+def gemm_tflops(dtype: str, device: str, n: int = 2048, repeats: int = 10) -> float:
+    """Dense (n x n) @ (n x 2n) matrix-product rate at ``dtype`` on ``device``, TFLOPS."""
+    a = torch.randn(n, n, device=device).to(DTYPES[dtype])
+    b = torch.randn(n, 2 * n, device=device).to(DTYPES[dtype])
+    for _ in range(2):
+        a @ b
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return 2 * n * n * 2 * n * repeats / (time.perf_counter() - t0) / 1e12
+
+
+def count_gflop(teacher, batch: np.ndarray) -> float:
+    """GFLOP of one ``teacher.encode`` per image of ``batch`` (matrix products + attention)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    _register_cpu_attention_flops()
+    with FlopCounterMode(display=False) as counter:
+        teacher.encode(batch)
+    return counter.get_total_flops() / len(batch) / 1e9
+
+
 def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: str,
-                  width: int = 1280, height: int = 720) -> dict:
+                  width: int = 1280, height: int = 720, gemm: float | None = None) -> dict:
     """One row: throughput and peak memory of teacher ``name`` at ``dtype``."""
     from f3rm_drake.teachers import get_teacher
 
@@ -35,6 +83,7 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
     rng = np.random.default_rng(0)
     batch = rng.integers(0, 255, (batch_size, height, width, 3), dtype=np.uint8)
     out = teacher.encode(batch)  # warm-up (also checks the grid)
+    gflop = count_gflop(teacher, batch)
     assert tuple(out.shape[1:3][::-1]) == teacher.grid_size(width, height)
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -52,6 +101,8 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
     target = TARGETS_BF16_CPU.get(name) if (dtype == "bf16" and device == "cpu") else None
     return {"teacher": name, "dtype": dtype, "grid": f"{out.shape[2]}x{out.shape[1]}",
             "batch": batch_size, "images": n_batches * batch_size, "img/s": ips, "s/img": 1.0 / ips,
+            "GFLOP/img": gflop, "TFLOPS": gflop * ips / 1e3,
+            "bound img/s": gemm * 1e3 / gflop if gemm else "-",
             "peak MiB": peak, "build s": build_s,
             "target img/s": target if target is not None else "-",
             "ok": ("yes" if ips >= target else "NO") if target is not None else "-"}
@@ -85,11 +136,13 @@ def main(argv: list[str]) -> int:
     load = os.getloadavg()
     print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs", flush=True)
+    gemm = {d: gemm_tflops(d, args.device) for d in args.dtypes.split(",")}
+    print("dense GEMM rate: " + ", ".join(f"{d} {v:.2f} TFLOPS" for d, v in gemm.items()), flush=True)
     rows = []
     for name in args.teachers.split(","):
         for dtype in args.dtypes.split(","):
             n = max(args.batch_size, args.images // 2 if dtype == "fp32" else args.images)
-            rows.append(bench_teacher(name, dtype, n, args.batch_size, args.device))
+            rows.append(bench_teacher(name, dtype, n, args.batch_size, args.device, gemm=gemm[dtype]))
             print_table(rows[-1:])
         free_models()
     print_table(rows, title="\nteachers at 1280x720 (random weights)")
