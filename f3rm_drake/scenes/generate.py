@@ -114,11 +114,12 @@ def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
 
 
 def layout(objs: list[SceneObject], rng: np.random.Generator, roles: list[str] | None = None,
-           tries: int = 400) -> list[np.ndarray]:
+           tries: int = 400) -> list[np.ndarray | None]:
     """Random non-overlapping resting poses X_WO inside the workspace, in order.
 
     Footprints keep ``CLEARANCE`` apart, and ``TARGET_CLEARANCE`` around targets
-    (room for the hand)."""
+    (room for the hand). A distractor that finds no free spot in ``tries`` gets
+    None (the caller leaves it out); a target that finds none is an error."""
     roles = roles or ["distractor"] * len(objs)
     placed: list[tuple[np.ndarray, float]] = []
     poses: list[np.ndarray] = []
@@ -144,8 +145,10 @@ def layout(objs: list[SceneObject], rng: np.random.Generator, roles: list[str] |
                 poses.append(transform(R, (xy[0], xy[1], z + (0.0 if obj.welded else DROP))))
                 break
         else:
-            raise RuntimeError(f"could not place {obj.name} ({obj.description}) without overlap in "
-                               f"{tries} tries; use fewer distractors")
+            if role == "target":
+                raise RuntimeError(f"could not place {obj.name} ({obj.description}) without overlap in "
+                                   f"{tries} tries; use fewer distractors")
+            poses.append(None)
     return poses
 
 
@@ -258,7 +261,9 @@ def generate_scene(task_family: str, seed: int, num_distractors: int = 3, out_di
     objs, roles = build_objects(task_family, seed, num_distractors, role)
     rng = np.random.default_rng([SCENE_FAMILIES.index(task_family), seed, num_distractors,
                                  ROLES.index(role), 1])
-    poses = [rounded_pose(X) for X in layout(objs, rng, roles)]
+    poses = layout(objs, rng, roles)
+    keep = [i for i, X in enumerate(poses) if X is not None]  # distractors that did not fit are left out
+    objs, roles, poses = [objs[i] for i in keep], [roles[i] for i in keep], [rounded_pose(poses[i]) for i in keep]
     header = (f"f3rm-drake scene {name}: task family {task_family}, seed {seed}, "
               f"{num_distractors} distractors, role {role}.\n"
               f"Objects at their settled rest poses; load with f3rm_drake.systems.world.add_scene,\n"
