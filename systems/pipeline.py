@@ -181,7 +181,9 @@ class AfterFeatures(LeafSystem):
 class GraspExecutor(LeafSystem):
     """Inputs ``scan`` and ``grasps`` (GraspResult); output ``outcome`` (TrialOutcome):
     plans and simulates the trial on the Panda station (its own plant + SceneGraph,
-    controllers and Meshcat visualiser, built in the scene's current state)."""
+    controllers and Meshcat visualiser, built in the scene's current state).
+    ``task`` None: the grasps' task, or for a text query ``evaluation.protocols.judged_task``
+    (the named object held, unless the query names a part)."""
 
     def __init__(self, task: str | None, config: PipelineConfig, times: StageTimes, target: str | None = None,
                  meshcat=None) -> None:
@@ -193,8 +195,10 @@ class GraspExecutor(LeafSystem):
                                        prerequisites_of_calc={scan.ticket(), grasps.ticket()})
 
     def _calc(self, context, output) -> None:
+        from f3rm_drake.evaluation.protocols import judged_task
+
         result = self.get_input_port(1).Eval(context)
-        task = self._task or result.task
+        task = self._task or (judged_task(result.query, result.task) if result.mode == "language" else result.task)
         output.set_value(execute(self.get_input_port(0).Eval(context), result, task, self._config, self._times,
                                  target=self._target, meshcat=self._meshcat))
 

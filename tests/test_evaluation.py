@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from f3rm_drake.evaluation import harness, tables
-from f3rm_drake.evaluation.protocols import fewshot_trials, language_queries, language_sessions
+from f3rm_drake.evaluation.protocols import fewshot_trials, judged_task, language_queries, language_sessions
 
 CALLS = []
 
@@ -127,3 +127,57 @@ def test_language_queries_follow_the_ground_truth():
     for q in queries:
         if q["category"] == "relational":  # only for objects whose category is not unique
             assert names[q["target"]]["category"] == "mug" and "next to the" in q["query"]
+
+
+def test_relational_queries_single_out_their_target():
+    gt = {"objects": [_object("mug_0", "mug", "red", "ceramic", (0.4, 0.0)),
+                      _object("mug_1", "mug", "red", "ceramic", (0.6, 0.2)),
+                      _object("mug_2", "mug", "red", "ceramic", (0.62, -0.2)),
+                      _object("bowl_0", "bowl", "green", "ceramic", (0.45, 0.1)),
+                      _object("tape_0", "tape", "green", "tape", (0.6, -0.23))]}
+    queries = language_queries(gt, per_scene=5)
+    relational = {q["target"]: q["query"] for q in queries if q["category"] == "relational"}
+    # mug_0 is the mug nearest the bowl, mug_2 the one nearest the tape; mug_1 is near neither
+    assert relational == {"mug_0": "the mug next to the bowl", "mug_2": "the mug next to the tape"}
+    assert not any("tape tape" in q["query"] for q in queries)
+
+
+@pytest.mark.parametrize("query,retrieved,judged", [
+    ("a green glass mug", "mug_handle", "language"),  # no part named: the object, any part
+    ("the red screwdriver", "screwdriver_handle", "language"),
+    ("the handle of the red mug", "mug_handle", "mug_handle"),
+    ("the mug's handle", "mug_lip", "mug_handle"),  # the named part wins over the retrieved task
+    ("the screwdriver handle", "mug_handle", "screwdriver_handle"),
+    ("the rim of the cup", "mug_handle", "mug_lip"),
+    ("the caterpillar's ears", "mug_lip", "caterpillar_ear"),
+])
+def test_text_queries_are_judged_by_the_object_unless_they_name_a_part(query, retrieved, judged):
+    assert judged_task(query, retrieved) == judged
+
+
+def fake_language_session(spec: dict, out: Path, config) -> dict:
+    """Five queries, one per category; successes depend on the scene seed."""
+    queries = [{"query": f"q{i}", "target": f"o{i}", "category": c, "teacher": spec["teacher"],
+                "success": (spec["scene"]["seed"] + i) % 3 == 0, "reason": "success" if (spec["scene"]["seed"] + i) % 3 == 0 else "missed"}
+               for i, c in enumerate(("color", "material", "relational", "general", "ood"))]
+    return {**harness._base_record(spec, config), "queries": queries,
+            "success": sum(q["success"] for q in queries), "reason": "5 queries"}
+
+
+def test_language_table_has_the_paper_layout_and_matches_records(tmp_path):
+    for teacher in ("sim-oracle", "clip-vit-b16"):
+        harness.run_sweep(language_sessions(teacher, scenes=4), tmp_path, None, trial_fn=fake_language_session,
+                          prepare=False, progress=False)
+    md = harness.write_tables(tmp_path, "language")
+    records = harness.load_records(tmp_path, "language")
+    assert len(records) == 2 * 4 * 5
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "language.csv").read_text())))
+    assert [r["Category"] for r in rows] == ["Color", "Material", "Relational", "General", "OOD", "Total"]
+    assert [r[tables.PAPER_LANGUAGE_TITLE] for r in rows] == ["7/10", "7/10", "4/10", "4/10", "9/10", "31/50"]
+    for teacher in ("sim-oracle", "clip-vit-b16"):
+        mine = [r for r in records if r["teacher"] == teacher]
+        for row, cat in zip(rows, ("color", "material", "relational", "general", "ood")):
+            sel = [r for r in mine if r["category"] == cat]
+            assert row[tables.teacher_title(teacher)] == f"{sum(r['success'] for r in sel)}/{len(sel)}"
+        assert rows[-1][tables.teacher_title(teacher)] == f"{sum(r['success'] for r in mine)}/{len(mine)}"
+    assert "Table 2" in md and "missed" in md

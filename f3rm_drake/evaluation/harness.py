@@ -25,7 +25,7 @@ from typing import Callable
 from tqdm import tqdm
 
 from f3rm_drake.evaluation import tables
-from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, language_queries, scene_name
+from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, judged_task, language_queries, scene_name
 from f3rm_drake.io import atomic_write_bytes, atomic_write_json, read_json
 
 RECORD_FORMAT = "f3rm-drake-trial"
@@ -88,13 +88,24 @@ def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
             "outcome": outcome.to_json(), "stage_seconds": dict(times)}
 
 
+def _in_bin(p_W) -> bool:
+    """Whether an object origin at ``p_W`` lies inside the bin (within its walls, below their top)."""
+    import numpy as np
+
+    from f3rm_drake.systems.controllers import BIN_CENTER, BIN_SIZE
+
+    d = np.asarray(p_W) - BIN_CENTER
+    return bool(np.all(np.abs(d[:2]) < 0.5 * BIN_SIZE[:2]) and d[2] < BIN_SIZE[2])
+
+
 def run_language_session(spec: dict, out: Path, config) -> dict:
-    """One scene, its generated queries in a row (no rescanning); each grasped object goes to the bin."""
-    from f3rm_drake.systems.execution import BIN_CENTER, BIN_SIZE, Trial, TrialScene
+    """One scene, its generated queries in a row (no rescanning); each grasped object goes to the bin.
+
+    A query succeeds when its target was lifted and held (any part, unless the
+    query names one: ``judged_task``) and then lies in the bin (paper Sec. 4.3)."""
+    from f3rm_drake.systems.execution import Trial, TrialScene
     from f3rm_drake.systems.pipeline import StageTimes, demo_task, infer_text_grasps
     from f3rm_drake.teachers import get_text_encoder
-
-    import numpy as np
 
     times = StageTimes()
     scan, field = ensure_scan(spec["scene"], out, config, times)
@@ -107,21 +118,24 @@ def run_language_session(spec: dict, out: Path, config) -> dict:
     results = []
     for q in queries:
         result = infer_text_grasps(field, tasks, q["query"], config, times, encoder)
-        outcome = trial.grasp([g["X_WG"] for g in result.grasps], "language", q["target"])
+        judge = judged_task(q["query"], result.task)
+        outcome = trial.grasp([g["X_WG"] for g in result.grasps], judge, q["target"])
         times.add("planning", outcome.timings.get("planning", 0.0))
         times.add("execution", outcome.timings.get("execution", 0.0))
-        in_bin = False
+        bin_drop, in_bin = None, False
         if outcome.held_objects:
-            trial.drop_in_bin(outcome.held_objects)
+            t0 = time.perf_counter()
+            bin_drop = trial.drop_in_bin(outcome.held_objects)
             trial.station.advance_to(trial.station.time() + 1.0)
-            p = trial.object_poses()[q["target"]].translation()
-            in_bin = bool(np.all(np.abs(p[:2] - BIN_CENTER[:2]) < 0.5 * BIN_SIZE[:2]))
+            in_bin = _in_bin(trial.object_poses()[q["target"]].translation())
+            times.add("execution", time.perf_counter() - t0)
         trial.finish_station()
         success = outcome.success and in_bin
-        reason = outcome.reason if not outcome.success else ("success" if in_bin else "slipped")
+        reason = outcome.reason if not outcome.success else ("success" if in_bin else "not in bin")
         results.append({**q, "teacher": spec["teacher"], "success": success, "reason": reason,
-                        "retrieved_task": result.task, "num_candidates": len(result.grasps),
-                        "inference_reason": result.reason, "in_bin": in_bin, "outcome": outcome.to_json()})
+                        "judged_as": judge, "retrieved_task": result.task, "num_candidates": len(result.grasps),
+                        "inference_reason": result.reason, "bin_drop": bin_drop, "in_bin": in_bin,
+                        "outcome": outcome.to_json()})
     return {**_base_record(spec, config), "queries": results, "stage_seconds": dict(times),
             "success": sum(r["success"] for r in results), "reason": f"{len(results)} queries"}
 

@@ -15,6 +15,8 @@ role and distractor count of its scene and of its demo scenes.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from f3rm_drake.scenes import TASK_FAMILIES
@@ -25,11 +27,32 @@ DEMO_SEEDS = (0, 1)
 FEWSHOT_SEED0 = 100
 LANGUAGE_SEED0 = 500
 NUM_DISTRACTORS = 3
+#: A relational query ("the mug next to the bowl") needs its target this much (m)
+#: closer to the neighbour's category than any other object of its own category.
+RELATION_MARGIN = 0.05
 LANGUAGE_CATEGORIES = ("color", "material", "relational", "general", "ood")
 #: Categories the demos cover (paper: mugs, screwdrivers, caterpillar, cups / racks).
 DEMO_CATEGORIES = ("mug", "screwdriver", "caterpillar", "cup", "drying rack")
 #: Grasp tasks used for language retrieval (the place task needs a held cup).
 LANGUAGE_TASKS = tuple(t for t in TASK_FAMILIES if t != "cup_on_rack")
+#: Judging task of a language query that names no part: the named object held, any part (paper Sec. 4.3).
+LANGUAGE_JUDGE = "language"
+#: Words of a query that name the part of a grasp task.
+TASK_PART_WORDS = {"mug_lip": ("lip", "rim"), "mug_handle": ("handle",), "caterpillar_ear": ("ear", "ears"),
+                   "screwdriver_handle": ("handle",)}
+
+
+def judged_task(query: str, retrieved_task: str | None) -> str:
+    """The task a text-query grasp is judged by: ``"language"`` (the named object
+    lifted and held, by any part) unless the query names a part ("the mug's
+    handle"), then the grasp task of that part, on the object it names when it
+    names one (the retrieved task when several fit)."""
+    words = set(re.findall(r"[a-z]+", query.lower()))
+    named = [t for t, part_words in TASK_PART_WORDS.items() if words & set(part_words)]
+    if not named:
+        return LANGUAGE_JUDGE
+    candidates = [t for t in named if t.split("_")[0] in words] or named  # the object named too
+    return retrieved_task if retrieved_task in candidates else candidates[0]
 
 
 def scene_spec(family: str, seed: int, role: str = "test", num_distractors: int = NUM_DISTRACTORS) -> dict:
@@ -60,9 +83,27 @@ def language_sessions(teacher: str, scenes: int = 10) -> list[dict]:
              "demo_scenes": {t: demo_scenes(t) for t in LANGUAGE_TASKS}} for i in range(scenes)]
 
 
-def _nearest(obj: dict, others: list[dict]) -> dict | None:
-    p = np.asarray(obj["X_WO"])[:3, 3]
-    return min(others, key=lambda o: np.linalg.norm(np.asarray(o["X_WO"])[:3, 3] - p), default=None)
+def _position(obj: dict) -> np.ndarray:
+    return np.asarray(obj["X_WO"])[:3, 3]
+
+
+def _distance_to(obj: dict, others: list[dict]) -> float:
+    return min((float(np.linalg.norm(_position(o) - _position(obj))) for o in others), default=np.inf)
+
+
+def _relation(obj: dict, same: list[dict], objects: list[dict]) -> dict | None:
+    """The object of another category nearest to ``obj``, when that singles ``obj`` out
+    among ``same`` (its category): every other one is ``RELATION_MARGIN`` farther
+    from that neighbour's category. None otherwise."""
+    others = [o for o in objects if o["category"] != obj["category"]]
+    if not others or len(same) < 2:
+        return None
+    neighbour = min(others, key=lambda o: float(np.linalg.norm(_position(o) - _position(obj))))
+    near = [o for o in objects if o["category"] == neighbour["category"]]
+    d = _distance_to(obj, near)
+    if all(_distance_to(s, near) >= d + RELATION_MARGIN for s in same if s["name"] != obj["name"]):
+        return neighbour
+    return None
 
 
 def language_queries(ground_truth: dict, per_scene: int = 5, seed: int = 0) -> list[dict]:
@@ -70,9 +111,11 @@ def language_queries(ground_truth: dict, per_scene: int = 5, seed: int = 0) -> l
 
     colour / material: "the <colour|material> <category>" where that attribute
     singles the object out among its category; general: "<category>" where the
-    category is unique; relational: "the <category> next to the <neighbour>";
+    category is unique; relational: "the <category> next to the <neighbour>" where
+    the target is the one of its category nearest to the neighbour's category;
     ood: an object of a category the demos do not cover. At most one query per
-    category and target, ``per_scene`` in all, cycling through the categories.
+    target, ``per_scene`` in all, cycling through the categories from the one
+    ``seed`` picks (so a sweep's categories are balanced).
     """
     objects = [o for o in ground_truth["objects"] if not o.get("welded")]
     by_cat: dict[str, list[dict]] = {}
@@ -85,6 +128,8 @@ def language_queries(ground_truth: dict, per_scene: int = 5, seed: int = 0) -> l
         ood = not any(d in cat for d in DEMO_CATEGORIES)
         for key, kind in (("color", "color"), ("material", "material")):
             value = attrs.get(key)
+            if value == cat:  # "the tape tape"
+                continue
             if value and len(same) > 1 and sum(s.get("attributes", {}).get(key) == value for s in same) == 1:
                 options[kind].append({"query": f"the {value} {cat}", "target": o["name"]})
             elif value and len(same) == 1 and not ood:
@@ -92,17 +137,18 @@ def language_queries(ground_truth: dict, per_scene: int = 5, seed: int = 0) -> l
         if len(same) == 1:
             options["ood" if ood else "general"].append({"query": cat if not ood else f"the {cat}",
                                                          "target": o["name"]})
-        neighbour = _nearest(o, [x for x in ground_truth["objects"] if x["name"] != o["name"]
-                                 and x["category"] != cat])
-        if neighbour is not None and len(same) > 1:
+        neighbour = _relation(o, same, ground_truth["objects"])
+        if neighbour is not None:
             options["relational"].append({"query": f"the {cat} next to the {neighbour['category']}",
                                           "target": o["name"]})
     rng = np.random.default_rng(seed)
     for values in options.values():
         rng.shuffle(values)
     queries, used = [], set()
+    k = seed % len(LANGUAGE_CATEGORIES)  # scenes start the cycle at different categories (balanced table)
+    order = LANGUAGE_CATEGORIES[k:] + LANGUAGE_CATEGORIES[:k]
     while len(queries) < per_scene and any(options.values()):
-        for cat in LANGUAGE_CATEGORIES:
+        for cat in order:
             while options[cat] and options[cat][0]["target"] in used:
                 options[cat].pop(0)
             if options[cat] and len(queries) < per_scene:

@@ -18,6 +18,7 @@ PAPER_FEWSHOT = {
 }
 #: Paper Table 2 (successes out of 10 per category).
 PAPER_LANGUAGE = {"color": 7, "material": 7, "relational": 4, "general": 4, "ood": 9}
+PAPER_LANGUAGE_TITLE = "Paper (CLIP ViT-L/14)"
 CATEGORY_TITLES = {"color": "Color", "material": "Material", "relational": "Relational", "general": "General",
                    "ood": "OOD"}
 
@@ -67,17 +68,17 @@ def fewshot_rows(records: list[dict], skipped: dict[str, str] | None = None) -> 
 
 
 def language_rows(records: list[dict]) -> list[dict]:
-    """One row per query category plus the total, ours beside the paper's."""
+    """Paper Table 2: one row per query category and the total; one column of
+    "k/n" per teacher, the paper's count (CLIP ViT-L/14) beside them."""
+    teachers = sorted({r["teacher"] for r in records})
     rows = []
-    for teacher in sorted({r["teacher"] for r in records}):
-        tot_k = tot_n = 0
-        for cat in LANGUAGE_CATEGORIES:
-            k, n = _count(records, teacher=teacher, category=cat)
-            tot_k, tot_n = tot_k + k, tot_n + n
-            rows.append({"Teacher": teacher_title(teacher), "Category": CATEGORY_TITLES[cat],
-                         "Ours": f"{k}/{n}" if n else "-", "Paper": f"{PAPER_LANGUAGE[cat]}/10"})
-        rows.append({"Teacher": teacher_title(teacher), "Category": "Total", "Ours": f"{tot_k}/{tot_n}",
-                     "Paper": "31/50"})
+    for cat in (*LANGUAGE_CATEGORIES, None):
+        row = {"Category": CATEGORY_TITLES[cat] if cat else "Total"}
+        for teacher in teachers:
+            k, n = _count(records, teacher=teacher, **({"category": cat} if cat else {}))
+            row[teacher_title(teacher)] = f"{k}/{n}" if n else "-"
+        row[PAPER_LANGUAGE_TITLE] = f"{PAPER_LANGUAGE[cat]}/10" if cat else f"{sum(PAPER_LANGUAGE.values())}/50"
+        rows.append(row)
     return rows
 
 
