@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 from pydrake.geometry import Meshcat, MeshcatParams, QueryObject
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
 from f3rm_drake.io import atomic_write_bytes, read_json
@@ -69,6 +69,10 @@ class ExecutionConfig:
     hold_time: float = 2.0
     #: Rest time after a release before a place is judged.
     release_time: float = 2.0
+    #: After a release the hand backs off this far along its approach.
+    retreat_distance: float = 0.10
+    #: Place: turns (deg) of the given cup grasps about the cup's axis tried after them.
+    cup_grasp_yaws: tuple[float, ...] = (90.0, -90.0)
     #: The target must rise by this fraction of the lift height.
     lift_fraction: float = 0.5
     #: A contact on the mug body counts as the lip within this distance below the rim.
@@ -125,6 +129,17 @@ class TrialScene:
             raise FileNotFoundError(
                 f"{path} is neither a scan (no ground_truth.json) nor a scene directory (no scene.json)")
         return cls(lambda plant, parser: add_scene(plant, parser, scene_dir), ground_truth)
+
+    def task_poses(self, task: str) -> list:
+        """The ground-truth X_WG (4x4 lists) of ``task`` in this scene: the target's
+        poses for a grasp task, the rack's place poses for ``cup_on_rack``."""
+        if task in PLACE_TASKS:
+            holder = next((o for o in self.ground_truth["objects"] if task in o.get("task_poses", {})), None)
+        else:
+            holder = self.object(self.target(task)) if self.target(task) else None
+        if holder is None or task not in holder.get("task_poses", {}):
+            raise ValueError(f"the scene has no ground-truth {task!r} poses")
+        return holder["task_poses"][task]
 
     def object(self, name: str) -> dict:
         for obj in self.ground_truth["objects"]:
@@ -286,24 +301,27 @@ class Trial:
 
     def plan_grasp(self, planner: ScenePlanner, X_WG: RigidTransform, q_start: np.ndarray
                    ) -> tuple[dict | None, str]:
-        """Pre-grasp, grasp and lift configurations and the path there; (None, why) if infeasible."""
+        """Grasp, lift and pre-grasp configurations and the path there; (None, why) if
+        infeasible. The grasp (the most constrained) is solved first; the lift and the
+        pre-grasp are solved near it, so approach and lift are short joint moves."""
         cfg = self.config.planning
+        contact = self.objects_near(planner, X_WG.translation(), self.config.grasp_contact_radius)
+        with planner.allowing_contact(contact):
+            q_grasp = planner.solve_ik(X_WG, q_start)
+            if q_grasp is None:
+                return None, "no IK for the grasp"
+            q_lift = planner.solve_ik(lifted(X_WG, cfg.lift_height), q_grasp, cfg.ik_max_step)
+            if q_lift is None:
+                return None, "no IK for the lift"
         for distance in (cfg.pregrasp_distance, *cfg.pregrasp_fallbacks):
-            q_pre = planner.solve_ik(gripper_offset(X_WG, -distance), q_start)
+            q_pre = planner.solve_ik(gripper_offset(X_WG, -distance), q_grasp, cfg.ik_max_step)
             if q_pre is not None:
                 break
         else:
             return None, "no IK for the pre-grasp"
-        contact = self.objects_near(planner, X_WG.translation(), self.config.grasp_contact_radius)
         with planner.allowing_contact(contact):
-            q_grasp = planner.solve_ik(X_WG, q_pre)
-            if q_grasp is None:
-                return None, "no IK for the grasp"
             if not planner.is_edge_free(q_pre, q_grasp):
                 return None, "approach in collision"
-            q_lift = planner.solve_ik(lifted(X_WG, cfg.lift_height), q_grasp)
-            if q_lift is None:
-                return None, "no IK for the lift"
             approach = planner.time_path([q_pre, q_grasp], cfg.approach_speed)
             lift = planner.time_path([q_grasp, q_lift], cfg.approach_speed)
         path = planner.plan_path(q_start, q_pre)
@@ -441,9 +459,12 @@ class Trial:
         return self.object_poses()[name] @ X_WO0.inverse() @ X_WF0
 
     def carry(self, X_WG: RigidTransform, held: Sequence[str], release: bool = True,
-              above: float | None = None) -> str:
+              above: float | None = None, q_hint: np.ndarray | None = None) -> str:
         """Moves the held objects to ``X_WG`` (lowered from a pre-pose ``above`` it,
-        default ``pregrasp_distance``), opens the hand and rises back; "ok" or why not."""
+        default ``pregrasp_distance``), opens the hand, waits ``settle_time`` and
+        retreats ``retreat_distance`` back along the approach (so the open fingers
+        slide off the released object instead of dragging it); "ok" or why not.
+        ``q_hint``: a configuration at ``X_WG`` found before (seeds the IK)."""
         cfg = self.config.planning
         above = cfg.pregrasp_distance if above is None else above
         planner = self.planner()
@@ -453,16 +474,20 @@ class Trial:
                 for r in robot:
                     planner.checker.SetCollisionFilteredBetween(r, body, True)
         q_now = self.station.panda_positions()[:ARM_DOFS]
-        q_pre = planner.solve_ik(lifted(X_WG, above), q_now)
-        if q_pre is None:
-            return "no IK for the pre-place"
         with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
                                                         self.config.grasp_contact_radius)):
-            q_place = planner.solve_ik(X_WG, q_pre)
+            q_place = planner.solve_ik(X_WG, q_now if q_hint is None else q_hint)
             if q_place is None:
                 return "no IK for the place"
+            q_pre = planner.solve_ik(lifted(X_WG, above), q_place, cfg.ik_max_step) if above else q_place
+            if q_pre is None or not planner.is_free(q_pre):
+                return "no IK for the pre-place"
             down = planner.time_path([q_pre, q_place], cfg.approach_speed)
-            back = planner.time_path([q_place, q_pre], cfg.approach_speed)
+            if release:
+                q_back = planner.solve_ik(gripper_offset(X_WG, -self.config.retreat_distance), q_place,
+                                          cfg.ik_max_step)
+                back = planner.time_path([q_place, q_pre if q_back is None else q_back],
+                                         cfg.approach_speed)
         path = planner.plan_path(q_now, q_pre)
         if path is None:
             return "no collision-free path to the pre-place"
@@ -470,7 +495,7 @@ class Trial:
         t_open = (to_pre.end_time() - to_pre.start_time()) + (down.end_time() - down.start_time())
         arm = [to_pre, down]
         if release:
-            arm += [self._hold_segment(q_place, self.config.close_time + 0.2), back]
+            arm += [self._hold_segment(q_place, self.config.close_time + self.config.settle_time), back]
         self._play(arm, [(t_open, FINGER_SQUEEZE), (t_open + self.config.close_time, FINGER_OPEN)]
                    if release else [])
         end = self.station.commander.arm.end_time()
@@ -482,43 +507,102 @@ class Trial:
         q = ScenePlanner.full(q_arm).reshape(-1, 1)
         return PiecewisePolynomial.ZeroOrderHold([0.0, duration], np.hstack([q, q]))
 
-    def place(self, place_poses: Sequence, grasp_pose, task: str, cup: str, rack: str | None
+    def place(self, place_poses: Sequence, grasp_poses: Sequence, task: str, cup: str, rack: str | None
               ) -> TrialOutcome:
-        """Grasps ``cup`` with ``grasp_pose`` (given, not evaluated), carries it to the
-        first feasible of the ranked ``place_poses`` and releases it; success when
-        the cup rests on the rack (touching it, not the table, not the hand) after
-        ``release_time``."""
-        places = [np.asarray(X, float)[:3, 3] for X in list(place_poses)[:self.config.max_candidates]]
-        outcome = self.grasp([grasp_pose], "cup_grasp", cup, free_points=places)
-        outcome.task = task
-        if not outcome.success:
-            outcome.reason = "no plan" if outcome.reason == "no plan" else "missed"
-            outcome.success = False
+        """Grasps ``cup`` (given, not evaluated), carries it to the first feasible of
+        the ranked ``place_poses`` and releases it; success when the cup rests on
+        the rack (touching it, not the table, not the hand) ``release_time`` after
+        the hand let go and backed off.
+
+        The place poses hold the cup as ``grasp_poses[0]`` does. The cup is round,
+        so any of ``grasp_poses`` and each of them turned about the cup's axis
+        (``cup_grasp_yaws``) holds it the same way up to a turn; the first of these
+        grasps with a plan and with IK for one of the place poses (moved by the
+        grasp's offset from the first, so the cup goes to the same place) is executed."""
+        cfg = self.config
+        places = [RigidTransform(np.asarray(X, float)) for X in list(place_poses)[:cfg.max_candidates]]
+        outcome = TrialOutcome(False, "no candidate", task, cup)
+        if not places:
             return outcome
-        outcome.success, outcome.reason = False, "no candidate"
-        if len(place_poses) == 0:
+        X_WG0 = RigidTransform(np.asarray(grasp_poses, float).reshape(-1, 4, 4)[0])
+        self.finish_station()
+        planner = self.planner()
+        for X_WG in self.cup_grasps(grasp_poses, cup):
+            X_G0G = X_WG0.inverse() @ X_WG
+            moved = [X @ X_G0G for X in places]
+            if self._reachable(planner, X_WG) is None:
+                outcome.skipped.append({"index": None, "reason": "no IK for the cup grasp"})
+                continue
+            hints = []  # quick IK of the places in order, up to the first reachable one
+            for X in moved:
+                if not hints or hints[-1] is None:
+                    hints.append(self._reachable(planner, X))
+            if hints[-1] is None:
+                outcome.skipped.append({"index": None, "reason": "no IK for any place with this grasp"})
+                continue
+            hints += [None] * (len(moved) - len(hints))
+            held = self.grasp([X_WG.GetAsMatrix4()], "cup_grasp", cup, free_points=[X.translation() for X in moved])
+            outcome.timings.update(held.timings)
+            if held.reason != "no plan":
+                break
+            outcome.skipped += held.skipped
+        else:
+            outcome.reason = "no plan"
+            return outcome
+        outcome.rise, outcome.touched_parts = held.rise, held.touched_parts
+        if not held.success:
+            outcome.reason = "missed"
             return outcome
         t0 = time.perf_counter()
         why = "no plan"
-        for i, X in enumerate(list(place_poses)[:self.config.max_candidates]):
-            why = self.carry(RigidTransform(np.asarray(X, float)), [cup])
+        for i, (X, q_hint) in enumerate(zip(moved, hints)):
+            why = self.carry(X, [cup], q_hint=q_hint)
             if why == "ok":
-                outcome.executed_index, outcome.X_WG = i, np.asarray(X, float).tolist()
+                outcome.executed_index, outcome.X_WG = i, X.GetAsMatrix4().tolist()
                 break
             outcome.skipped.append({"index": i, "reason": why})
         outcome.timings["place"] = time.perf_counter() - t0
         if why != "ok":
             outcome.reason = "no plan"
             return outcome
-        self.station.advance_to(self.station.time() + self.config.release_time)
+        self.station.advance_to(self.station.time() + cfg.release_time)
         touching = self.contacts_between(cup, exclude_fingers=False)
-        on_rack = (rack in touching) if rack else bool(touching - {"table", "robot"})
-        if on_rack and "table" not in touching and "robot" not in touching:
+        outcome.held_objects = sorted(touching)
+        if "robot" in touching:
+            outcome.reason = "slipped"  # still in (or dragged by) the hand
+        elif rack in touching and "table" not in touching and self.peg_inside(cup, rack):
             outcome.success, outcome.reason = True, "success"
         else:
-            outcome.reason = "missed" if "table" in touching else "slipped"
-        outcome.held_objects = sorted(touching)
+            outcome.reason = "missed"
         return outcome
+
+    def peg_inside(self, cup: str, rack: str) -> str | None:
+        """The frame name of a peg tip of ``rack`` inside the cup as it is now (within its
+        radius of the cup's axis, between its bottom and rim): the cup hangs on that peg."""
+        X_CW = self.object_poses()[cup].inverse()
+        dims = self.scene.object(cup).get("dimensions", {})
+        radius, height = dims.get("radius", 0.03), dims.get("height", 0.1)
+        for frame in sorted(self.scene.object(rack).get("frames", {})):
+            X_WTip = self._frame_now(rack, frame) if frame.endswith("_tip") else None
+            if X_WTip is not None:
+                p = X_CW @ X_WTip.translation()
+                if np.hypot(p[0], p[1]) < radius and 0.0 < p[2] < height:
+                    return frame
+        return None
+
+    def cup_grasps(self, grasp_poses: Sequence, cup: str) -> list[RigidTransform]:
+        """``grasp_poses``, then each turned about the (upright) cup's axis by ``cup_grasp_yaws``."""
+        given = [RigidTransform(X) for X in np.asarray(grasp_poses, float).reshape(-1, 4, 4)]
+        X_WC = RigidTransform(np.asarray(self.scene.object(cup)["X_WO"], float))
+        turns = [X_WC @ RigidTransform(RotationMatrix.MakeZRotation(np.radians(yaw))) @ X_WC.inverse()
+                 for yaw in self.config.cup_grasp_yaws]
+        return given + [turn @ X for turn in turns for X in given]
+
+    def _reachable(self, planner: ScenePlanner, X_WG: RigidTransform) -> np.ndarray | None:
+        """A configuration at ``X_WG`` by quick IK (contact allowed with what is near it), or None."""
+        with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
+                                                        self.config.grasp_contact_radius)):
+            return planner.solve_ik(X_WG, self.q_arm, collision_attempts=0)
 
     def drop_in_bin(self, held: Sequence[str]) -> str:
         """Carries the held objects above the bin and lets go (language protocol)."""
@@ -540,8 +624,9 @@ def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
     """Runs one trial: ranked ``grasps`` (4x4 X_WG each) for ``task`` in a scan or
     scene directory. The target defaults to the scene's "target" object; for
     ``cup_on_rack`` the grasps are place poses, the cup (the object with a
-    ``cup_grasp``) is first picked with ``place_grasp`` (default: its first
-    ground-truth ``cup_grasp``) and must end up on the rack. ``html``: write the
+    ``cup_grasp``) is first picked with the first feasible of ``place_grasp``
+    (one 4x4 or a ranked list; default: its ground-truth ``cup_grasp`` poses, the
+    first being the one the place poses assume) and must end up on the rack. ``html``: write the
     Meshcat recording of the trial there (a self-contained page)."""
     if html is not None and meshcat is None:
         meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
@@ -551,9 +636,9 @@ def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
     if task in PLACE_TASKS:
         objects = scene.ground_truth["objects"]
         cup = next(o for o in objects if "cup_grasp" in o.get("task_poses", {}))
-        grasp_pose = place_grasp if place_grasp is not None else cup["task_poses"]["cup_grasp"][0]
+        grasp_poses = place_grasp if place_grasp is not None else cup["task_poses"]["cup_grasp"]
         rack = next((o["name"] for o in objects if "rack" in o["category"]), None)
-        outcome = trial.place(grasps, grasp_pose, task, cup["name"], rack)
+        outcome = trial.place(grasps, grasp_poses, task, cup["name"], rack)
     else:
         outcome = trial.grasp(grasps, task, target)
     trial.finish_station()

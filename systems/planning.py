@@ -52,7 +52,12 @@ class PlanningConfig:
     lift_height: float = 0.15
     ik_position_tol: float = 0.003
     ik_angle_tol_deg: float = 3.0
-    ik_attempts: int = 3
+    #: IK starts without the collision constraint (the seed, then random ones) ...
+    ik_attempts: int = 8
+    #: ... and with it (the seed, then the colliding solutions).
+    ik_collision_attempts: int = 2
+    #: Largest joint change (rad) on the short Cartesian moves (approach, lift, place).
+    ik_max_step: float = 1.0
     rrt_iterations: int = 1500
     rrt_step: float = 0.3
     edge_step: float = 0.03
@@ -201,38 +206,60 @@ class ScenePlanner:
             [0.0, 0.0, HAND_TO_GRIPPER_OFFSET])
 
     # -- inverse kinematics ---------------------------------------------------
-    def solve_ik(self, X_WG: RigidTransform, q_seed: np.ndarray) -> np.ndarray | None:
+    def solve_ik(self, X_WG: RigidTransform, q_seed: np.ndarray, max_step: float | None = None,
+                 collision_attempts: int | None = None) -> np.ndarray | None:
         """Arm configuration putting the gripper at ``X_WG`` with the current
-        clearance, nearest ``q_seed``; None when none was found. The first try
-        has no collision constraint (fast; kept when it is free anyway), the
-        later ones add ``MinimumDistanceLowerBoundConstraint`` from perturbed seeds."""
+        clearance, nearest ``q_seed``; None when none was found.
+
+        SNOPT from one seed often stalls on these near-limit poses, so it is
+        started from ``q_seed`` and then from ``ik_attempts - 1`` random
+        configurations, first without the collision constraint (fast; a
+        solution is kept when it is free anyway); the colliding solutions then
+        seed solves with ``MinimumDistanceLowerBoundConstraint``. ``max_step``:
+        reject solutions farther than this (rad, any joint) from ``q_seed``, for
+        short Cartesian moves (approach, lift) that must not swing the arm;
+        ``collision_attempts`` overrides ``ik_collision_attempts`` (0: a quick check)."""
         cfg = self.config
-        hand = self.plant.GetFrameByName("panda_hand", self.world.panda)
         seed = self.full(q_seed)
-        for attempt in range(cfg.ik_attempts):
-            ik = InverseKinematics(self.plant, self._plant_context)
-            q = ik.q()
-            p = X_WG.translation()
-            ik.AddPositionConstraint(hand, [0.0, 0.0, HAND_TO_GRIPPER_OFFSET], self.plant.world_frame(),
-                                     p - cfg.ik_position_tol, p + cfg.ik_position_tol)
-            ik.AddOrientationConstraint(self.plant.world_frame(), X_WG.rotation(), hand,
-                                        RotationMatrix(), np.radians(cfg.ik_angle_tol_deg))
-            prog = ik.get_mutable_prog()
-            prog.AddBoundingBoxConstraint(FINGER_OPEN, FINGER_OPEN, q[ARM_DOFS:])
-            if attempt:
-                prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
-                    self.checker, 0.0, self._checker_context, None, 0.02), q)
-            prog.AddQuadraticErrorCost(np.eye(len(q)), seed, q)
-            guess = seed.copy()
-            if attempt > 1:
-                guess[:ARM_DOFS] = np.clip(seed[:ARM_DOFS] + self.rng.normal(0, 0.3 * attempt, ARM_DOFS),
-                                           self.lower, self.upper)
-            result = Solve(prog, guess)
-            if result.is_success():
-                q_arm = result.GetSolution(q)[:ARM_DOFS]
+        guesses = [seed] + [self.full(self.rng.uniform(self.lower, self.upper))
+                            for _ in range(cfg.ik_attempts - 1)]
+        near = (lambda q: True) if max_step is None else (
+            lambda q: np.max(np.abs(q - seed[:ARM_DOFS])) <= max_step)
+        colliding = []
+        for guess in guesses:
+            q_arm = self._ik(X_WG, seed, guess, collision=False)
+            if q_arm is not None and near(q_arm):
                 if self.is_free(q_arm):
                     return q_arm
+                colliding.append(q_arm)
+        n = cfg.ik_collision_attempts if collision_attempts is None else collision_attempts
+        for q_arm in ([q_seed[:ARM_DOFS]] + colliding)[:n]:
+            q_arm = self._ik(X_WG, seed, self.full(q_arm), collision=True)
+            if q_arm is not None and near(q_arm) and self.is_free(q_arm):
+                return q_arm
         return None
+
+    def _ik(self, X_WG: RigidTransform, seed: np.ndarray, guess: np.ndarray, collision: bool
+            ) -> np.ndarray | None:
+        """One SNOPT solve of the gripper pose (``ik_position_tol``, ``ik_angle_tol_deg``)
+        nearest ``seed`` from ``guess``; the arm's 7 positions or None."""
+        cfg = self.config
+        hand = self.plant.GetFrameByName("panda_hand", self.world.panda)
+        ik = InverseKinematics(self.plant, self._plant_context)
+        q = ik.q()
+        p = X_WG.translation()
+        ik.AddPositionConstraint(hand, [0.0, 0.0, HAND_TO_GRIPPER_OFFSET], self.plant.world_frame(),
+                                 p - cfg.ik_position_tol, p + cfg.ik_position_tol)
+        ik.AddOrientationConstraint(self.plant.world_frame(), X_WG.rotation(), hand,
+                                    RotationMatrix(), np.radians(cfg.ik_angle_tol_deg))
+        prog = ik.get_mutable_prog()
+        prog.AddBoundingBoxConstraint(FINGER_OPEN, FINGER_OPEN, q[ARM_DOFS:])
+        if collision:
+            prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
+                self.checker, 0.0, self._checker_context, None, 0.02), q)
+        prog.AddQuadraticErrorCost(np.eye(len(q)), seed, q)
+        result = Solve(prog, guess)
+        return result.GetSolution(q)[:ARM_DOFS] if result.is_success() else None
 
     # -- paths and timing -----------------------------------------------------
     def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray) -> list[np.ndarray] | None:
