@@ -12,9 +12,10 @@ import torch
 
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields import load_field, train_field
+from f3rm_drake.fields.distill import DistillTerm, distill
 from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
 from f3rm_drake.fields.fusion import FusionConfig
-from f3rm_drake.fields.heads import HeadConfig
+from f3rm_drake.fields.heads import FieldHead, HeadConfig
 from f3rm_drake.fields.synthetic import FeatureFunction, render_view, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import split_frames
 from f3rm_drake.teachers.base import FeatureMaps
@@ -93,6 +94,42 @@ def test_hash_encoding_matches_reference_and_is_differentiable_in_points():
         xg = x0.clone().requires_grad_(True)
         ag = torch.autograd.grad(enc(xg).sum(), xg)[0][0, axis]
         assert abs(float(fd) - float(ag)) < 1e-2 * max(1.0, abs(float(ag)))
+
+
+class _TwoHeads(torch.nn.Module):
+    """A feature head (hashed and dense levels + frequencies) and a sigmoid colour head."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.f = FieldHead(HeadConfig(HashEncodingConfig(4, 2, 10, 4, 32, init_scale=1e-2), num_frequencies=2,
+                                      hidden_dim=16), 5)
+        self.c = FieldHead(HeadConfig(HashEncodingConfig(3, 2, 9, 8, 64), num_frequencies=0, hidden_dim=8,
+                                      num_layers=1), 3)
+
+    def feature(self, x):
+        return self.f(x)
+
+    def color(self, x):
+        return torch.sigmoid(self.c(x))
+
+
+def test_compact_table_distillation_equals_dense_adam():
+    torch.manual_seed(0)
+    dense, compact = _TwoHeads(), _TwoHeads()
+    compact.load_state_dict(dense.state_dict())
+    init = {k: v.clone() for k, v in dense.state_dict().items()}
+    pts_f, pts_c = torch.rand(300, 2, 3) * 0.5, torch.rand(250, 2, 3) * 0.5  # only part of the grid is touched
+    tgt_f, tgt_c = torch.randn(300, 5), torch.rand(250, 3)
+    for model, compact_tables in ((dense, False), (compact, True)):
+        terms = [DistillTerm("f", pts_f, tgt_f, model.feature), DistillTerm("c", pts_c, tgt_c, model.color)]
+        distill(list(model.parameters()), terms, 30, 64, 1e-2, "cpu", progress=False, compact_tables=compact_tables)
+    for name, value in compact.state_dict().items():
+        torch.testing.assert_close(value, dense.state_dict()[name], rtol=1e-5, atol=1e-8, msg=name)
+    for head in (compact.f, compact.c):
+        assert head.grid.replay is None
+        table = head.grid.table.detach()
+        changed = (table != init[("f" if head is compact.f else "c") + ".grid.table"]).any(-1)
+        assert 0 < int(changed.sum()) < table.shape[0]  # trained rows, and untouched rows left as they were
 
 
 def test_fusion_recovers_depth_colour_and_features(fusion_scene):

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.fields.encodings import HashEncoding, interpolate
 from f3rm_drake.fields.rendering import camera_rays, composite_weights, sample_rays, weight_quantile_samples
 from f3rm_drake.teachers.base import FeatureMaps
 
@@ -149,27 +150,151 @@ def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr, eps=1e-15)
 
 
+class _StopForward(Exception):
+    """Raised by the recorder once every compacted encoding of a term has been evaluated."""
+
+
+@dataclasses.dataclass
+class _CompactTable:
+    """The rows of one hash table that fixed training points touch, trained in place of the table."""
+
+    encoding: HashEncoding
+    rows: torch.Tensor  # (M,) int64 rows of encoding.table
+    param: torch.nn.Parameter  # (M, F) their values, trained
+    corners: dict[int, tuple[torch.Tensor, torch.Tensor]]  # term -> (R, k L 8) int32 compact rows, weights
+
+    def replay(self, term: int, batch: torch.Tensor) -> Callable[[HashEncoding, torch.Tensor], torch.Tensor]:
+        idx, w = self.corners[term]
+        levels = self.encoding.config.num_levels
+        idx = idx.index_select(0, batch).to(self.param.device, torch.int64).reshape(-1, levels, 8)
+        w = w.index_select(0, batch).to(self.param.device).reshape(-1, levels, 8)
+
+        def encode(_enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
+            if x.shape[0] != idx.shape[0] or x.requires_grad:
+                raise RuntimeError("a compacted hash encoding was called with points other than its batch")
+            return interpolate(self.param, idx, w)
+
+        return encode
+
+    def write_back(self) -> None:
+        with torch.no_grad():
+            self.encoding.table.index_copy_(0, self.rows, self.param.detach().to(self.encoding.table.dtype))
+
+
+def _compact_tables(params: list[torch.nn.Parameter], terms: list[DistillTerm], device,
+                    chunk: int = 16384) -> list[_CompactTable]:
+    """Compact trainable tables for the hash encodings the terms' heads evaluate once per point.
+
+    Exactness: with fixed points only the rows at their cell corners ever get a gradient, and Adam
+    without weight decay leaves a row whose gradient has always been zero unchanged; so Adam on
+    the gathered rows, scattered back afterwards, is dense Adam on the table. The corner rows and
+    trilinear weights of every point are computed once here instead of at every step.
+    """
+    trainable = {id(p) for p in params}
+    calls: dict[int, dict[HashEncoding, int]] = {}
+    for ti, term in enumerate(terms):  # which encodings does each term evaluate, how often?
+        owner = getattr(term.predict, "__self__", None)
+        encs = [m for m in owner.modules() if isinstance(m, HashEncoding) and id(m.table) in trainable] \
+            if isinstance(owner, torch.nn.Module) else []
+        counts = dict.fromkeys(encs, 0)
+
+        def count(enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
+            counts[enc] += 1
+            return interpolate(enc.table, *enc.corners(x))
+
+        _with_replay(encs, count, lambda: term.predict(term.points[:1].reshape(-1, 3).to(device)))
+        calls[ti] = counts
+    # an encoding evaluated more than once by some term cannot be replayed: it stays dense
+    usable = [e for e in {e for c in calls.values() for e in c}
+              if all(c.get(e, 0) <= 1 for c in calls.values()) and any(c.get(e, 0) for c in calls.values())]
+    recorded: dict[HashEncoding, dict[int, tuple[list, list]]] = {e: {} for e in usable}
+    for ti, term in enumerate(terms):
+        encs = [e for e in usable if calls[ti].get(e)]
+        if not encs:
+            continue
+        for s in range(0, term.points.shape[0], chunk):
+            left = [len(encs)]
+
+            def record(enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
+                idx, w = enc.corners(x)
+                store = recorded[enc].setdefault(ti, ([], []))
+                store[0].append(idx.to(torch.int32).cpu())
+                store[1].append(w.cpu())
+                left[0] -= 1
+                if left[0] == 0:
+                    raise _StopForward
+                return interpolate(enc.table, idx, w)
+
+            pts = term.points[s:s + chunk]
+            _with_replay(encs, record, lambda: term.predict(pts.reshape(-1, 3).to(device)))
+    tables = []
+    for enc, per_term in recorded.items():
+        idx = {ti: torch.cat(i) for ti, (i, _) in per_term.items()}
+        used = torch.zeros(enc.table.shape[0], dtype=torch.bool)
+        for i in idx.values():
+            used[i.reshape(-1).long()] = True
+        rows = used.nonzero().reshape(-1)
+        remap = torch.full((enc.table.shape[0],), -1, dtype=torch.int32)
+        remap[rows] = torch.arange(rows.numel(), dtype=torch.int32)
+        corners = {}
+        for ti, (_, w) in per_term.items():
+            rays = terms[ti].points.shape[0]
+            corners[ti] = (remap.index_select(0, idx[ti].reshape(-1)).reshape(rays, -1), torch.cat(w).reshape(rays, -1))
+        param = torch.nn.Parameter(enc.table.detach()[rows.to(enc.table.device)].clone())
+        tables.append(_CompactTable(enc, rows.to(enc.table.device), param, corners))
+    return tables
+
+
+def _with_replay(encodings: list[HashEncoding], replay, run: Callable[[], object]) -> None:
+    """``run()`` without gradients while ``encodings`` evaluate through ``replay``; stops at ``_StopForward``."""
+    for e in encodings:
+        e.replay = replay
+    try:
+        with torch.no_grad():
+            run()
+    except _StopForward:
+        pass
+    finally:
+        for e in encodings:
+            e.replay = None
+
+
 def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, lr: float,
             device: torch.device | str, progress: bool = True, desc: str = "distil",
-            seed: int = 0) -> list[float]:
-    """Adam on the mean squared error of every term; lr decays x0.1 over the run. Returns the loss history."""
-    opt = make_optimizer(params, lr)
+            seed: int = 0, compact_tables: bool = True) -> list[float]:
+    """Adam on the mean squared error of every term; lr decays x0.1 over the run. Returns the loss history.
+
+    With ``compact_tables`` the hash tables of the terms' heads are trained through a compact
+    copy of the rows the points touch (exactly the same result, much less work per step).
+    """
+    params = [p for p in params if p.requires_grad]
+    terms = [t for t in terms if t.points.shape[0] > 0]
+    tables = _compact_tables(params, terms, device) if compact_tables and steps > 0 else []
+    replaced = {id(t.encoding.table) for t in tables}
+    opt = make_optimizer([p for p in params if id(p) not in replaced] + [t.param for t in tables], lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 ** (s / max(steps, 1)))
     gen = torch.Generator().manual_seed(seed)
-    terms = [t for t in terms if t.points.shape[0] > 0]
     history = []
     bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False)
-    for _ in bar:
-        loss = torch.zeros((), device=device)
-        for term in terms:
-            idx = torch.randint(0, term.points.shape[0], (min(rays_per_batch, term.points.shape[0]),), generator=gen)
-            pts = term.points[idx].to(device)
-            pred = term.predict(pts.reshape(-1, 3)).reshape(*pts.shape[:2], -1).mean(1)
-            loss = loss + torch.mean((pred - term.targets[idx].to(device, torch.float32)) ** 2)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        history.append(loss.item())
-        bar.set_postfix(loss=f"{history[-1]:.4g}")
+    try:
+        for _ in bar:
+            loss = torch.zeros((), device=device)
+            for ti, term in enumerate(terms):
+                idx = torch.randint(0, term.points.shape[0], (min(rays_per_batch, term.points.shape[0]),),
+                                    generator=gen).sort().values  # sorted: neighbouring rays, nearby table rows
+                for t in tables:
+                    t.encoding.replay = t.replay(ti, idx) if ti in t.corners else None
+                pts = term.points.index_select(0, idx).to(device)
+                pred = term.predict(pts.reshape(-1, 3)).reshape(*pts.shape[:2], -1).mean(1)
+                loss = loss + torch.mean((pred - term.targets.index_select(0, idx).to(device, torch.float32)) ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            history.append(loss.item())
+            bar.set_postfix(loss=f"{history[-1]:.4g}")
+    finally:
+        for t in tables:
+            t.encoding.replay = None
+            t.write_back()
     return history

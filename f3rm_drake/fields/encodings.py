@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Callable
 
 import torch
 
@@ -80,12 +81,16 @@ class HashEncoding(torch.nn.Module):
         self.register_buffer("_primes", torch.tensor(_PRIMES, dtype=torch.int64), persistent=False)
         self.table = torch.nn.Parameter(
             (torch.rand(offsets[-1], cfg.features_per_level) * 2 - 1) * cfg.init_scale)
+        #: When set, ``forward(x)`` returns ``replay(self, x)`` instead (see ``distill.CompactHashTraining``).
+        self.replay: Callable[["HashEncoding", torch.Tensor], torch.Tensor] | None = None
 
     @property
     def output_dim(self) -> int:
         return self.config.num_levels * self.config.features_per_level
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def corners(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table rows (N, L, 8) int64 of each point's cell corners per level, and their trilinear weights
+        (N, L, 8) (corner c = cx + 2 cy + 4 cz; differentiable in ``x``)."""
         n, cfg = x.shape[0], self.config
         res = self.resolutions[None, :, None]
         pos = x.clamp(0.0, 1.0).unsqueeze(1) * res  # (N, L, 3)
@@ -93,7 +98,7 @@ class HashEncoding(torch.nn.Module):
         frac = pos - base  # gradients reach x through the trilinear weights
         w1 = torch.stack([1 - frac, frac], dim=-1)  # (N, L, 3, 2)
         w = (w1[:, :, 0, None, None, :] * w1[:, :, 1, None, :, None] * w1[:, :, 2, :, None, None])
-        w = w.reshape(n, cfg.num_levels, 8)  # corner c = cx + 2 cy + 4 cz
+        w = w.reshape(n, cfg.num_levels, 8)
         b = base.long()
         idx = torch.empty(n, cfg.num_levels, 8, dtype=torch.int64, device=x.device)
         if self._dense_levels:
@@ -106,10 +111,21 @@ class HashEncoding(torch.nn.Module):
             v = v * self._primes[:, None]
             hashed = v[:, :, 0, None, None, :] ^ v[:, :, 1, None, :, None] ^ v[:, :, 2, :, None, None]
             idx[:, h] = (hashed & (self._table_size - 1)).reshape(n, len(h), 8)
-        idx = idx + self._offsets[:, None]
-        feats = _GatherRows.apply(self.table, idx.reshape(-1)).reshape(n * cfg.num_levels, 8, cfg.features_per_level)
-        out = torch.bmm(w.reshape(n * cfg.num_levels, 1, 8).to(feats.dtype), feats)
-        return out.reshape(n, self.output_dim)
+        return idx + self._offsets[:, None], w
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.replay is not None:
+            return self.replay(self, x)
+        idx, w = self.corners(x)
+        return interpolate(self.table, idx, w)
+
+
+def interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Sum over the last axis of ``w * table[idx]``: (N, L, 8) rows and weights -> (N, L * F)."""
+    n, levels, corners = idx.shape
+    feats = _GatherRows.apply(table, idx.reshape(-1)).reshape(n * levels, corners, table.shape[1])
+    out = torch.bmm(w.reshape(n * levels, 1, corners).to(feats.dtype), feats)
+    return out.reshape(n, levels * table.shape[1])
 
 
 class FrequencyEncoding(torch.nn.Module):
