@@ -31,17 +31,19 @@ STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")
 
 @dataclasses.dataclass
 class PipelineConfig:
-    """Sizes of every stage (defaults: small enough for a 2-core CPU)."""
+    """Sizes of every stage (defaults: the demo's and the evaluation's, sized for a 2-core CPU)."""
 
     teacher: str = "sim-oracle"
     field: str = "fusion"
-    views: int = 24
-    width: int = 320
-    height: int = 180
-    field_steps: int | None = 30
+    views: int = 30
+    width: int = 640
+    height: int = 360
+    #: Distillation steps (None: the field's default, fusion 200). 30 steps left the
+    #: sim-oracle features nearly constant (cos to "a green glass mug" 0.38 on the mug
+    #: and on the plates alike), so no voxel passed the language filter.
+    field_steps: int | None = None
     #: Overrides of ``fields.fusion.FusionConfig`` (fusion field only).
-    fusion: dict = dataclasses.field(default_factory=lambda: {"rays_per_batch": 1024,
-                                                              "color_rays_per_view": 1024})
+    fusion: dict = dataclasses.field(default_factory=lambda: {"color_rays_per_view": 1024})
     device: str = "cpu"
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64})

@@ -113,6 +113,24 @@ def test_collision_rejects_a_hand_inside_geometry_and_keeps_a_free_one():
     assert mask.tolist() == [False, True]
 
 
+def test_proposals_in_collision_are_dropped_before_optimisation(handle_task):
+    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
+
+    field = mug_field(TEST_POSE)
+    free_fraction = {}
+    for before in (False, True):
+        cfg = InferenceConfig(**FAST, collision_before_optimisation=before)
+        pipe = _Pipeline(field, cfg)
+        voxels, _ = pipe.occupied_voxels()
+        Z = torch.as_tensor(handle_task.embedding(cfg.voxel_size))
+        t, R, _ = pipe.propose(voxels, torch.as_tensor(handle_task.query_points), _pose_cost(Z, None))
+        X = np.tile(np.eye(4), (len(t), 1, 1))
+        X[:, :3, :3], X[:, :3, 3] = R.numpy(), t.numpy()
+        assert len(X) == cfg.max_poses
+        free_fraction[before] = collision_free_mask(field, X, cfg).mean()
+    assert free_fraction[True] == 1.0 and free_fraction[False] < 0.9, free_fraction
+
+
 def test_hand_voxels_match_the_box_fallback():
     pts_mesh, pts_box = hand_collision_points(0.0075), hand_collision_points(0.0075, use_meshes=False)
     for m, b in zip(hand_meshes(), hand_meshes(use_meshes=False)):

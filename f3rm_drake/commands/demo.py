@@ -4,7 +4,9 @@ Generates a mug scene and a demo scene, scans both with the selfie-stick
 camera, learns ``fusion`` fields of the ``sim-oracle`` teacher, builds the
 mug tasks from the demo scene's ground-truth poses, infers a grasp for a
 demo task and for a text query, executes both on the simulated Panda and
-prints the outcomes; Meshcat recordings go to ``<out>/*.html``.
+prints the outcomes; Meshcat recordings go to ``<out>/*.html``. The demo
+task is judged by its part (the handle); the text query by the object it
+names (held and lifted, any part), as the paper's language protocol.
 """
 
 from __future__ import annotations
@@ -22,9 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--query", default=None,
                         help="text query (default: the description of the scene's mug)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
-    parser.add_argument("--views", type=int, default=30, help="scan views (default: %(default)s)")
-    parser.add_argument("--width", type=int, default=640, help="scan image width (default: %(default)s)")
-    parser.add_argument("--height", type=int, default=360, help="scan image height (default: %(default)s)")
+    parser.add_argument("--views", type=int, default=None, help="scan views (default: PipelineConfig's, 30)")
+    parser.add_argument("--width", type=int, default=None, help="scan image width (default: 640)")
+    parser.add_argument("--height", type=int, default=None, help="scan image height (default: 360)")
     parser.add_argument("--teacher", default="sim-oracle", help="teacher (default: %(default)s)")
     parser.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
 
@@ -39,8 +41,8 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     out: Path = args.out
-    config = PipelineConfig(teacher=args.teacher, views=args.views, width=args.width, height=args.height,
-                            device=args.device, progress=True)
+    sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
+    config = PipelineConfig(teacher=args.teacher, device=args.device, progress=True, **sizes)
     times = StageTimes()
     print(f"[demo] scenes: {args.task} test seed {args.seed} and its demo scene", flush=True)
     test_scene = _scene(generate_scene, args.task, args.seed, "test", out / "scenes" / "test")
@@ -72,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
               f"{', ' + result.reason if result.reason else ''})", flush=True)
         outcome = diagram.GetOutputPort(f"outcome_{i}").Eval(context)
         atomic_write_bytes(html, meshcats[i].StaticHtml().encode())
-        rows.append({"run": name, "task": outcome.task, "query": query if i else "", "success": outcome.success,
+        rows.append({"run": name, "task": outcome.task, "retrieved_task": result.retrieved_task,
+                     "query": query if i else "", "success": outcome.success,
                      "reason": outcome.reason, "executed_rank": outcome.executed_index,
                      "touched_parts": outcome.touched_parts, "outcome": outcome.to_json()})
     total = time.perf_counter() - t_start
@@ -80,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
                                               "stage_seconds": dict(times), "total_seconds": total})
     print()
     for r in rows:
-        print(f"  {r['run']:<10} task={r['task']:<12} success={r['success']!s:<5} reason={r['reason']:<12} "
+        judged = f"task={r['task']}" + (f" (demos of {r['retrieved_task']})" if r["retrieved_task"] else "")
+        print(f"  {r['run']:<10} {judged:<36} success={r['success']!s:<5} reason={r['reason']:<12} "
               f"rank={r['executed_rank']} parts={r['touched_parts']} {r['query']}")
     print("  stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     print(f"  total {total:.0f} s; Meshcat recordings: {out / 'demo_task.html'}, {out / 'demo_text.html'}")

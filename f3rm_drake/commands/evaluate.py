@@ -19,9 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="evaluation directory (reused to resume)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--field", default="fusion", choices=("fusion", "nerf"))
-    parser.add_argument("--views", type=int, default=24)
-    parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--height", type=int, default=180)
+    parser.add_argument("--views", type=int, default=None, help="scan views (default: PipelineConfig's, 30)")
+    parser.add_argument("--width", type=int, default=None, help="scan image width (default: 640)")
+    parser.add_argument("--height", type=int, default=None, help="scan image height (default: 360)")
     parser.add_argument("--device", default="cpu")
 
 
@@ -58,11 +58,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             specs += [{**s, "queries_per_scene": args.queries_per_scene}
                       for s in language_sessions(teacher, args.scenes)]
+    sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
     configs = {}
     for spec in specs:  # one pipeline config per teacher
-        configs.setdefault(spec["teacher"], PipelineConfig(
-            teacher=spec["teacher"], field=args.field, views=args.views, width=args.width,
-            height=args.height, device=args.device))
+        configs.setdefault(spec["teacher"], PipelineConfig(teacher=spec["teacher"], field=args.field,
+                                                           device=args.device, **sizes))
     for teacher, config in configs.items():
         mine = [s for s in specs if s["teacher"] == teacher]
         new = run_sweep(mine, args.out, config, workers=args.workers)

@@ -50,6 +50,8 @@ class InferenceConfig:
 
     ``max_poses`` and ``min_poses`` size the optimisation to a 2-core CPU; on a
     GPU the public code's 2048 minimum is affordable (``min_poses=2048``).
+    ``collision_before_optimisation``: keep the best ``max_poses`` proposals
+    whose hand is free (else the best, free or not).
     ``feature_cache``: optimise against f_alpha cached at the voxels and
     projected on the task's subspace (see ``grasping.voxels``); the final
     ranking always uses exact field queries. ``False`` queries the field at
@@ -70,6 +72,7 @@ class InferenceConfig:
     collision_alpha: float = 0.2
     collision_max_points: int = 10
     collision_include_fingers: bool = True
+    collision_before_optimisation: bool = False
     use_hand_meshes: bool = True
     num_results: int = 100
     chunk_points: int = 1 << 16
@@ -86,8 +89,11 @@ class InferenceConfig:
 
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
-        """The paper's language-guided defaults: 200 Adam steps at lr 2e-3."""
-        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 128, "min_poses": 32, **overrides})
+        """The paper's language-guided defaults: 200 Adam steps at lr 2e-3; as the public
+        code, proposals in collision are dropped before optimisation and only the palm is
+        checked (fingers may touch: a handle grasp's fingers hug the mug)."""
+        return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 128, "min_poses": 32,
+                      "collision_before_optimisation": True, "collision_include_fingers": False, **overrides})
 
 
 @dataclasses.dataclass
@@ -238,7 +244,13 @@ class _Pipeline:
         t = voxels.repeat_interleave(n_r, dim=0)
         cost = self.evaluate(t, R0, torch.zeros_like(t), query_points, cost_fn, backward=False)
         self.counts["proposals"] = len(t)
-        keep = torch.argsort(cost, stable=True)[: self.cfg.max_poses]
+        order = torch.argsort(cost, stable=True)
+        if self.cfg.collision_before_optimisation:  # the best max_poses whose hand is free (public code)
+            free, self.counts["proposals_checked"] = self.free_poses(t[order], R0[order], self.cfg.max_poses)
+            self.counts["proposals_free"] = len(free)
+            keep = order[free] if len(free) else order[: self.cfg.max_poses]  # all collide: _finish says so
+        else:
+            keep = order[: self.cfg.max_poses]
         return t[keep], R0[keep], cost[keep]
 
     def optimise(self, t: torch.Tensor, R0: torch.Tensor, query_points: torch.Tensor, cost_fn: CostFn):
@@ -276,8 +288,9 @@ class _Pipeline:
         return t[order], R[order], cost[order]
 
     @torch.no_grad()
-    def collision_free(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-        """Indices (in order) of the first ``num_results`` poses whose hand is free of dense geometry."""
+    def free_poses(self, t: torch.Tensor, R: torch.Tensor, limit: int) -> tuple[torch.Tensor, int]:
+        """Indices (in order) of the first ``limit`` poses whose hand is free of dense geometry,
+        and how many poses were checked to find them."""
         cfg = self.cfg
         hand = torch.as_tensor(hand_collision_points(cfg.voxel_size, cfg.collision_include_fingers,
                                                      use_meshes=cfg.use_hand_meshes), device=self.device,
@@ -291,10 +304,14 @@ class _Pipeline:
             hits = (a.reshape(len(x), -1) >= cfg.collision_alpha).sum(1)
             free.append(i + torch.nonzero(hits < cfg.collision_max_points)[:, 0])
             checked = i + len(x)
-            if sum(len(f) for f in free) >= cfg.num_results:
+            if sum(len(f) for f in free) >= limit:
                 break
-        self.counts["collision_checked"] = checked
-        idx = torch.cat(free)[: cfg.num_results] if free else torch.zeros(0, dtype=torch.long)
+        idx = torch.cat(free)[:limit] if free else torch.zeros(0, dtype=torch.long, device=t.device)
+        return idx, checked
+
+    def collision_free(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """Indices (in order) of the first ``num_results`` collision-free poses."""
+        idx, self.counts["collision_checked"] = self.free_poses(t, R, self.cfg.num_results)
         self.counts["collision_free"] = len(idx)
         return idx
 
