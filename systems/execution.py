@@ -479,14 +479,12 @@ class Trial:
             q_place = planner.solve_ik(X_WG, q_now if q_hint is None else q_hint)
             if q_place is None:
                 return "no IK for the place"
-            q_pre = planner.solve_ik(lifted(X_WG, above), q_place, cfg.ik_max_step) if above else q_place
-            if q_pre is None or not planner.is_free(q_pre):
+            q_pre = self._pre_place(planner, X_WG, q_place, above)
+            if q_pre is None:
                 return "no IK for the pre-place"
             down = planner.time_path([q_pre, q_place], cfg.approach_speed)
             if release:
-                q_back = planner.solve_ik(gripper_offset(X_WG, -self.config.retreat_distance), q_place,
-                                          cfg.ik_max_step)
-                back = planner.time_path([q_place, q_pre if q_back is None else q_back],
+                back = planner.time_path([q_place, self._retreat(planner, X_WG, q_place, q_pre)],
                                          cfg.approach_speed)
         path = planner.plan_path(q_now, q_pre)
         if path is None:
@@ -536,7 +534,7 @@ class Trial:
             hints = []  # quick IK of the places in order, up to the first reachable one
             for X in moved:
                 if not hints or hints[-1] is None:
-                    hints.append(self._reachable(planner, X))
+                    hints.append(self._reachable(planner, X, cfg.planning.pregrasp_distance))
             if hints[-1] is None:
                 outcome.skipped.append({"index": None, "reason": "no IK for any place with this grasp"})
                 continue
@@ -598,11 +596,44 @@ class Trial:
                  for yaw in self.config.cup_grasp_yaws]
         return given + [turn @ X for turn in turns for X in given]
 
-    def _reachable(self, planner: ScenePlanner, X_WG: RigidTransform) -> np.ndarray | None:
-        """A configuration at ``X_WG`` by quick IK (contact allowed with what is near it), or None."""
+    def _retreat(self, planner: ScenePlanner, X_WG: RigidTransform, q_place: np.ndarray,
+                 q_pre: np.ndarray) -> np.ndarray:
+        """Where the open hand backs off to after a release at ``X_WG``: ``retreat_distance``
+        (or a fallback) back along the approach's horizontal part (a hung cup stays
+        put while the fingers slide off sideways), straight up for a downward approach;
+        ``q_pre`` when neither is reachable."""
+        back = -X_WG.rotation().matrix()[:, 2]
+        back[2] = 0.0
+        direction = back / np.linalg.norm(back) if np.linalg.norm(back) > 0.3 else np.array([0.0, 0.0, 1.0])
+        for distance in (self.config.retreat_distance, *self.config.planning.pregrasp_fallbacks):
+            X_back = RigidTransform(X_WG.rotation(), X_WG.translation() + distance * direction)
+            q_back = planner.solve_ik(X_back, q_place, self.config.planning.ik_max_step)
+            if q_back is not None:
+                return q_back
+        return q_pre
+
+    def _pre_place(self, planner: ScenePlanner, X_WG: RigidTransform, q_place: np.ndarray, above: float,
+                   collision_attempts: int | None = None) -> np.ndarray | None:
+        """A collision-free configuration ``above`` (or a fallback distance) over ``X_WG`` near ``q_place``."""
+        if not above:
+            return q_place
+        cfg = self.config.planning
+        for distance in (above, *(d for d in cfg.pregrasp_fallbacks if d < above)):
+            q_pre = planner.solve_ik(lifted(X_WG, distance), q_place, cfg.ik_max_step, collision_attempts)
+            if q_pre is not None and planner.is_free(q_pre):
+                return q_pre
+        return None
+
+    def _reachable(self, planner: ScenePlanner, X_WG: RigidTransform, above: float = 0.0
+                   ) -> np.ndarray | None:
+        """A configuration at ``X_WG`` (and one ``above`` it) by quick IK, contact allowed
+        with what is near it; the one at ``X_WG`` or None."""
         with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
                                                         self.config.grasp_contact_radius)):
-            return planner.solve_ik(X_WG, self.q_arm, collision_attempts=0)
+            q = planner.solve_ik(X_WG, self.q_arm, collision_attempts=0)
+            if q is None or self._pre_place(planner, X_WG, q, above, collision_attempts=0) is None:
+                return None
+            return q
 
     def drop_in_bin(self, held: Sequence[str]) -> str:
         """Carries the held objects above the bin and lets go (language protocol)."""
