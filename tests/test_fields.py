@@ -280,6 +280,27 @@ def test_nerf_reaches_stated_psnr_on_cpu(scan, features):
     assert field.feature(field.bounds.mean(0, keepdim=True)).shape == (1, FEATURE_DIM)
 
 
+def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():
+    from f3rm_drake.fields.nerf import NerfField, nerf_box
+
+    box = nerf_box(np.array([[0.1, -0.4, -0.03], [0.8, 0.4, 0.35]]), 0.3)
+    assert box[:, :2].reshape(-1).tolist() == pytest.approx([-0.2, -0.7, 1.1, 0.7])
+    field = NerfField("density", 1, box, HashEncodingConfig(4, 2, 12, 4, 32), 7, 16, 0.005, 32, None, 30.0)
+    assert field.occupancy.occupied.shape == (30, 32, 9)  # near-cubic cells, 32 along the longest side
+    ball = torch.tensor([0.45, 0.0, 0.05])
+    field.density = lambda x: 1e4 * ((x - ball).norm(dim=-1) < 0.08).float()  # a dense ball, empty elsewhere
+    assert field.occupancy.occupied.all()
+    field.update_occupancy(0.01)
+    centres = field.occupancy.cell_centres()
+    occ = field.occupancy.occupied.reshape(-1)
+    near = (centres - ball).norm(dim=-1)
+    assert occ[near < 0.04].all() and not occ[near > 0.08 + float(field.occupancy.cell_size.norm())].any()
+    for _ in range(3):  # partial updates keep the ball and never refill empty space
+        field.update_occupancy(0.01, all_cells=False)
+    assert field.occupancy.occupied.reshape(-1)[near < 0.04].all()
+    assert field.occupancy.occupied.float().mean() < 0.01
+
+
 def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
     import f3rm_drake.fields.nerf as nerf
 

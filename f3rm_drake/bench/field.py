@@ -21,7 +21,7 @@ from f3rm_drake.bench.common import PeakMemory, print_table
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.fusion import FusionConfig
 from f3rm_drake.fields.heads import frequency_feature_head
-from f3rm_drake.fields.nerf import NerfConfig, train_nerf_field
+from f3rm_drake.fields.nerf import NerfConfig, cpu_config, train_nerf_field
 from f3rm_drake.fields.synthetic import FeatureFunction, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import build_fusion_field, evaluate_field, field_bounds, split_frames
 
@@ -52,6 +52,55 @@ def _boundary_cosine(field, dataset, frames, features) -> float | None:
     return float(torch.cat(cos).mean()) if cos else None
 
 
+def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
+    """nerf at a reduced resolution: s per step, held-out metrics every ``--nerf-eval-every`` steps
+    (first step / training seconds at which each target is met), then the feature stage."""
+    if args.nerf_scan is not None:
+        dataset, features = ScanDataset.load(args.nerf_scan), None
+    train, held = split_frames(len(dataset))
+    steps = args.nerf_steps
+    overrides = dict(steps=steps, feature_steps=max(steps // 2, 1))
+    cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
+        NerfConfig(max_image_width=args.nerf_width, **overrides)
+    clock = {"train": 0.0, "last": time.perf_counter()}
+    curve, reached = [], {}
+    targets = {"psnr_db": lambda m: m["psnr_db"] >= 28.0, "depth_1cm": lambda m: m["depth_med_mm"] <= 10.0}
+
+    def on_step(step: int, field) -> None:
+        now = time.perf_counter()
+        clock["train"] += now - clock["last"]
+        if step % args.nerf_eval_every == 0 or step == steps:
+            m = evaluate_field(field, dataset, held, None)
+            row = {"step": step, "train_s": clock["train"], "psnr_db": m.get("psnr"),
+                   "depth_med_mm": 1000 * m["depth_error_median_m"] if m.get("depth_error_median_m") else None}
+            curve.append(row)
+            for name, ok in targets.items():
+                if name not in reached and row["depth_med_mm"] is not None and ok(row):
+                    reached[name] = (step, round(clock["train"], 1))
+            print_table([row])
+        clock["last"] = time.perf_counter()
+
+    teacher = features.teacher if features is not None else "density"
+    bounds = field_bounds(dataset)
+    t0 = time.perf_counter()
+    field = train_nerf_field(dataset, train, teacher, features, bounds, cfg, args.device, progress=True,
+                             on_step=on_step)
+    feature_s = time.perf_counter() - clock["last"]
+    field.quantize_().eval()
+    m = evaluate_field(field, dataset, held, features)
+    print_table(curve, title="nerf held-out metrics during stage 1 (train_s excludes evaluation)")
+    row = {"field": f"nerf ({steps}+{cfg.feature_steps} steps, {args.nerf_width} px)",
+           "build_s": clock["train"] + feature_s, "rgb_s_per_step": clock["train"] / max(steps, 1),
+           "feature_stage_s": feature_s, "psnr_db": m.get("psnr"),
+           "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
+           "reached (step, s)": reached or None, "wall_s": time.perf_counter() - t0}
+    if features is not None:
+        row["feat_cos_boundary"] = _boundary_cosine(field, dataset, held, features)
+    field.save(str(tmp / "scene_nerf"))
+    row["scene_mb"] = _dir_mb(tmp / "scene_nerf")
+    return row
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m f3rm_drake.bench field", description=__doc__)
     p.add_argument("--scan", type=Path, default=None)
@@ -63,6 +112,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--fusion-steps", type=int, default=None)
     p.add_argument("--nerf-steps", type=int, default=300)
     p.add_argument("--nerf-width", type=int, default=160, help="nerf image width on CPU (reduced resolution)")
+    p.add_argument("--nerf-eval-every", type=int, default=100,
+                   help="held-out RGB / depth metrics every N nerf steps (time to quality; not counted as training)")
+    p.add_argument("--nerf-only", action="store_true", help="only the nerf part")
+    p.add_argument("--nerf-scan", type=Path, default=None,
+                   help="train the nerf on this scan instead (e.g. a Drake scan; RGB and depth metrics only)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--skip-nerf", action="store_true")
     args = p.parse_args(argv)
@@ -83,6 +137,10 @@ def main(argv: list[str]) -> int:
     desc = f"{len(dataset)} views {dataset.intrinsics.width}x{dataset.intrinsics.height}, D={features.feature_dim}, "\
            f"{hf}x{wf} cells"
     print(f"scene: {'synthetic' if args.scan is None else scan} ({desc}); threads {torch.get_num_threads()}")
+
+    if args.nerf_only:
+        print_table([_bench_nerf(args, dataset, features, tmp)], title=f"nerf benchmark ({desc}, device {args.device})")
+        return 0
 
     # -- fusion: build time, peak memory, quality, size ------------------------------------------
     import open3d  # noqa: F401  (import time is not build time)
@@ -116,23 +174,6 @@ def main(argv: list[str]) -> int:
 
     # -- nerf at reduced resolution ---------------------------------------------------------------
     if not args.skip_nerf:
-        cfg = NerfConfig(steps=args.nerf_steps, feature_steps=max(args.nerf_steps // 2, 1),
-                         max_image_width=args.nerf_width)
-        if args.device == "cpu":  # a lighter sampler so CPU steps stay short
-            cfg = dataclasses.replace(cfg, rays_per_batch=1024, feature_rays_per_batch=2048, render_samples=256,
-                                      occupancy_resolution=64)
-        t0 = time.perf_counter()
-        field = train_nerf_field(dataset, train, features.teacher, features, bounds, cfg, args.device,
-                                 progress=True)
-        total = time.perf_counter() - t0
-        field.quantize_().eval()
-        m = evaluate_field(field, dataset, held, features)
-        rows.append({"field": f"nerf ({args.nerf_steps}+{cfg.feature_steps} steps, {args.nerf_width} px)",
-                     "build_s": total, "s_per_step": total / (cfg.steps + cfg.feature_steps),
-                     "psnr_db": m.get("psnr"), "depth_med_mm": 1000 * m["depth_error_median_m"],
-                     "feat_cos": m.get("feature_cosine_mean"),
-                     "feat_cos_boundary": _boundary_cosine(field, dataset, held, features)})
-        field.save(str(tmp / "scene_nerf"))
-        rows[-1]["scene_mb"] = _dir_mb(tmp / "scene_nerf")
+        rows.append(_bench_nerf(args, dataset, features, tmp))
     print_table(rows, title=f"field benchmark ({desc}, device {args.device})")
     return 0

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import io
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -44,11 +44,15 @@ class NerfConfig:
     feature_rays_per_batch: int = 4096
     lr: float = 1e-2
     distortion_weight: float = 0.002
-    render_samples: int = 512  # fine samples across the box diagonal
-    occupancy_resolution: int = 128
+    render_samples: int = 512  # fine samples across the diagonal of the given bounds
+    occupancy_resolution: int = 128  # cells along the box's longest side (cubic cells)
     occupancy_every: int = 16
-    occupancy_alpha: float = 0.005
-    warmup_steps: int = 64  # before the first occupancy update every cell is sampled
+    occupancy_alpha: float = 0.01  # a cell is occupied when its (decayed max) alpha exceeds min(this, mean)
+    occupancy_decay: float = 0.95
+    warmup_steps: int = 64  # before the first occupancy update every cell is sampled; then all cells are
+    occupancy_warmup_updates: int = 256  # re-evaluated until this step, a random quarter + the occupied after
+    density_scale: float = 30.0  # 1/m; sigma = density_scale * exp(raw - 1)
+    box_margin: float = 0.0  # m the NeRF box extends the given bounds in x, y (to hold the table around them)
     pose_refinement: bool = False
     pose_lr: float = 6e-4
     samples_per_feature_ray: int = 2
@@ -56,8 +60,37 @@ class NerfConfig:
     checkpoint_every: int = 500
 
 
+def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
+    """The paper's NeRF sized for a CPU at a reduced resolution: 1024 rays per step, a density grid
+    of 12 levels up to 512 (finer cells than a ``max_image_width``-px pixel are never seen), 256
+    samples across the bounds' diagonal, a 128-cell occupancy grid."""
+    return dataclasses.replace(
+        NerfConfig(), density_grid=HashEncodingConfig(12, 2, 19, 16, 512, init_scale=1e-4), rays_per_batch=1024,
+        feature_rays_per_batch=2048, render_samples=256, warmup_steps=16, max_image_width=max_image_width,
+        **overrides)
+
+
 def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
     return torch.exp(x.clamp(-15.0, 15.0))
+
+
+def nerf_box(bounds: np.ndarray | torch.Tensor, margin: float) -> torch.Tensor:
+    """The NeRF's box: ``bounds`` extended ``margin`` (m) in x and y.
+
+    The cameras see the table around the workspace; outside the box only the learned
+    background colour can explain it, so a box that stops at the workspace grows
+    floaters on its faces (no contraction on a tabletop: a bigger box is enough).
+    """
+    box = torch.as_tensor(np.asarray(bounds), dtype=torch.float32).clone()
+    box[0, :2] -= margin
+    box[1, :2] += margin
+    return box
+
+
+def occupancy_shape(bounds: torch.Tensor, resolution: int) -> tuple[int, int, int]:
+    """Cells per axis so that the longest side has ``resolution`` cells and cells are near cubic."""
+    ext = (bounds[1] - bounds[0]).double()
+    return tuple(max(1, int(round(float(e / ext.max()) * resolution))) for e in ext)
 
 
 class NerfField(BoundedField):
@@ -67,23 +100,26 @@ class NerfField(BoundedField):
 
     def __init__(self, teacher: str, feature_dim: int, bounds, density_grid: HashEncodingConfig,
                  geo_feature_dim: int, hidden_dim: int, render_step: float, occupancy_resolution: int,
-                 feature_head: HeadConfig | None) -> None:
+                 feature_head: HeadConfig | None, density_scale: float) -> None:
         res = int(occupancy_resolution)
-        super().__init__(teacher, feature_dim, torch.as_tensor(bounds), render_step, (res, res, res), hidden_dim)
+        bounds = torch.as_tensor(bounds, dtype=torch.float32)
+        super().__init__(teacher, feature_dim, bounds, render_step, occupancy_shape(bounds, res), hidden_dim)
         self.config_args = {"density_grid": dataclasses.asdict(density_grid), "geo_feature_dim": geo_feature_dim,
                             "hidden_dim": hidden_dim, "render_step": render_step,
-                            "occupancy_resolution": res}
+                            "occupancy_resolution": res, "density_scale": float(density_scale)}
         self.grid = HashEncoding(density_grid)
         self.geo_mlp = mlp(self.grid.output_dim, hidden_dim, 1, 1 + geo_feature_dim)
         self.color_mlp = mlp(geo_feature_dim, hidden_dim, 2, 3)
         self.background = torch.nn.Parameter(torch.zeros(3))  # colour of rays that leave the box
         self.feature_head = FieldHead(feature_head, feature_dim) if feature_head is not None else None
+        # per-cell decayed maximum of the sampled alpha (Instant-NGP's density grid); not saved
+        self.register_buffer("occupancy_alpha", torch.zeros(self.occupancy.occupied.shape), persistent=False)
 
     def _geo(self, x01: torch.Tensor) -> torch.Tensor:
         return self.geo_mlp(self.grid(x01))
 
     def _sigma(self, geo: torch.Tensor) -> torch.Tensor:
-        return _trunc_exp(geo[:, 0] - 1.0) * (1.0 / float(self.occupancy.cell_size.min()))
+        return _trunc_exp(geo[:, 0] - 1.0) * self.config_args["density_scale"]
 
     def _density(self, x01: torch.Tensor) -> torch.Tensor:
         return self._sigma(self._geo(x01))
@@ -112,22 +148,30 @@ class NerfField(BoundedField):
     def from_config(cls, c: dict[str, Any]) -> "NerfField":
         return cls(c["teacher"], c["feature_dim"], c["bounds"], HashEncodingConfig(**c["density_grid"]),
                    c["geo_feature_dim"], c["hidden_dim"], c["render_step"], c["occupancy_resolution"],
-                   HeadConfig.from_dict(c["feature_head"]) if c["feature_head"] is not None else None)
+                   HeadConfig.from_dict(c["feature_head"]) if c["feature_head"] is not None else None,
+                   c.get("density_scale", c["occupancy_resolution"] / min(np.ptp(np.asarray(c["bounds"]), 0))))
 
     @torch.no_grad()
-    def update_occupancy(self, alpha_threshold: float, chunk: int = 65536) -> None:
-        """Marks the cells whose density at a jittered point gives alpha above the threshold."""
-        centres = self.occupancy.cell_centres()
-        jitter = (torch.rand_like(centres) - 0.5) * self.occupancy.cell_size
-        pts = centres + jitter
-        occ = torch.cat([1 - torch.exp(-self.density(pts[s:s + chunk]) * self.render_step) > alpha_threshold
-                         for s in range(0, len(pts), chunk)])
-        self.occupancy.occupied.copy_(occ.reshape(self.occupancy.occupied.shape) | self._dilated())
+    def update_occupancy(self, alpha_threshold: float, decay: float = 0.95, all_cells: bool = True,
+                         chunk: int = 65536) -> None:
+        """Instant-NGP's occupancy update: alpha at a jittered point per cell, kept as a decayed maximum.
 
-    def _dilated(self) -> torch.Tensor:
-        # keep the previous occupancy's 1-cell neighbourhood so thin surfaces are not lost between updates
-        occ = self.occupancy.occupied.float()[None, None]
-        return torch.nn.functional.max_pool3d(occ, 3, 1, 1)[0, 0] > 0.5
+        Evaluates every cell, or (``all_cells=False``) a random quarter plus the occupied ones;
+        a cell is occupied when its value exceeds ``min(alpha_threshold, mean value)``.
+        """
+        occ, ema = self.occupancy, self.occupancy_alpha.view(-1)
+        n = ema.numel()
+        if all_cells:
+            cells = torch.arange(n, device=ema.device)
+        else:
+            random = torch.randint(0, n, (n // 4,), device=ema.device)
+            cells = torch.unique(torch.cat([random, occ.occupied.view(-1).nonzero().view(-1)]))
+        pts = occ.cell_centres(cells)
+        pts = pts + (torch.rand_like(pts) - 0.5) * occ.cell_size
+        alpha = torch.cat([1 - torch.exp(-self.density(pts[s:s + chunk]) * self.render_step)
+                           for s in range(0, len(pts), chunk)])
+        ema[cells] = torch.maximum(ema[cells] * decay, alpha)
+        occ.occupied.view(-1).copy_(ema > min(alpha_threshold, float(ema.mean())))
 
 
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
@@ -164,19 +208,24 @@ def _checkpoint_path(out: Path) -> Path:
 def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
                      bounds: np.ndarray, config: NerfConfig | None = None, device: str | torch.device = "cpu",
                      steps: int | None = None, progress: bool = True, checkpoint_dir: Path | None = None,
-                     resume: bool = False, seed: int = 0) -> NerfField:
-    """Stage 1 (RGB NeRF, ``steps``) then stage 2 (feature distillation, ``config.feature_steps``)."""
+                     resume: bool = False, seed: int = 0,
+                     on_step: Callable[[int, NerfField], None] | None = None) -> NerfField:
+    """Stage 1 (RGB NeRF, ``steps``) then stage 2 (feature distillation, ``config.feature_steps``).
+
+    ``on_step(step, field)`` is called after every stage-1 step (e.g. held-out metrics in a benchmark).
+    """
     cfg = config or NerfConfig()
     steps = cfg.steps if steps is None else steps
     device = torch.device(device)
     torch.manual_seed(seed)
-    bounds_t = torch.as_tensor(bounds, dtype=torch.float32)
+    bounds_t = nerf_box(bounds, cfg.box_margin)
     diag = float((bounds_t[1] - bounds_t[0]).norm())
+    step_size = float(np.linalg.norm(np.ptp(np.asarray(bounds, dtype=float), 0))) / cfg.render_samples
     feature_dim = features.feature_dim if features is not None else \
         {"density": 1, "rgb": 4, "intermediate": cfg.hidden_dim}[teacher]
     field = NerfField(teacher, feature_dim, bounds_t, cfg.density_grid, cfg.geo_feature_dim, cfg.hidden_dim,
-                      diag / cfg.render_samples, cfg.occupancy_resolution,
-                      cfg.feature_head if features is not None else None).to(device)
+                      step_size, cfg.occupancy_resolution,
+                      cfg.feature_head if features is not None else None, cfg.density_scale).to(device)
     # RGB supervision at most max_image_width wide (intrinsics rescaled, images area-resampled)
     intr = dataset.intrinsics
     scale = min(1.0, cfg.max_image_width / intr.width)
@@ -197,6 +246,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             raise FileNotFoundError(f"no checkpoint to resume from ({ckpt}); train without --resume")
         state = torch.load(ckpt, map_location=device, weights_only=False)
         field.load_state_dict(state["field"])
+        field.occupancy_alpha.copy_(state["occupancy_alpha"])
         poses.load_state_dict(state["poses"])
         opt.load_state_dict(state["opt"])
         if pose_opt is not None and state.get("pose_opt"):
@@ -206,7 +256,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     bar = tqdm(range(start, steps), desc="nerf rgb", disable=not progress, initial=start, total=steps)
     for step in bar:
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
-            field.update_occupancy(cfg.occupancy_alpha)
+            field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay,
+                                   all_cells=step < cfg.occupancy_warmup_updates)
         fi = torch.randint(0, len(frames), (cfg.rays_per_batch,), generator=gen)
         px = torch.randint(0, w * h, (cfg.rays_per_batch,), generator=gen)
         rows, cols = px // w, px % w
@@ -229,14 +280,17 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if pose_opt is not None:
             pose_opt.step()
         psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
-        bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}")
+        bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}", samples=len(ray_idx) // len(o))
+        if on_step is not None:
+            on_step(step + 1, field)
         if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
             buf = io.BytesIO()
-            torch.save({"step": step + 1, "field": field.state_dict(), "poses": poses.state_dict(),
+            torch.save({"step": step + 1, "field": field.state_dict(), "occupancy_alpha": field.occupancy_alpha,
+                        "poses": poses.state_dict(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
     if steps > 0:
-        field.update_occupancy(cfg.occupancy_alpha)
+        field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay)
     if features is not None and cfg.feature_steps > 0:
         _distill_features(field, dataset, frames, features, poses, cfg, device, progress, seed)
     if ckpt is not None and ckpt.is_file():

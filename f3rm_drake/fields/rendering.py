@@ -75,11 +75,14 @@ class OccupancyGrid(torch.nn.Module):
         idx, inside = self.cell_index(x)
         return self.occupied[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
 
-    def cell_centres(self) -> torch.Tensor:
-        """(Rx * Ry * Rz, 3) world coordinates of every cell centre (C order)."""
-        axes = [(torch.arange(r, device=self.bounds.device) + 0.5) / r for r in self.occupied.shape]
-        g = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        return self.bounds[0] + g * (self.bounds[1] - self.bounds[0])
+    def cell_centres(self, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """(M, 3) world coordinates of the centres of the flat (C order) ``cells`` (default: all)."""
+        rx, ry, rz = self.occupied.shape
+        if cells is None:
+            cells = torch.arange(rx * ry * rz, device=self.bounds.device)
+        ijk = torch.stack([cells // (ry * rz), (cells // rz) % ry, cells % rz], -1)
+        res = torch.tensor(self.occupied.shape, device=self.bounds.device)
+        return self.bounds[0] + (ijk + 0.5) / res * (self.bounds[1] - self.bounds[0])
 
 
 def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, grid: OccupancyGrid, step: float,
