@@ -60,6 +60,8 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     train, held = split_frames(len(dataset))
     steps = args.nerf_steps
     overrides = dict(steps=steps, feature_steps=max(steps // 2, 1))
+    if args.nerf_margin is not None:
+        overrides["box_margin"] = args.nerf_margin
     cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
         NerfConfig(max_image_width=args.nerf_width, **overrides)
     clock = {"train": 0.0, "last": time.perf_counter()}
@@ -115,6 +117,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--nerf-eval-every", type=int, default=100,
                    help="held-out RGB / depth metrics every N nerf steps (time to quality; not counted as training)")
     p.add_argument("--nerf-only", action="store_true", help="only the nerf part")
+    p.add_argument("--nerf-margin", type=float, default=None, help="nerf box margin in x, y (m; NerfConfig.box_margin)")
     p.add_argument("--nerf-scan", type=Path, default=None,
                    help="train the nerf on this scan instead (e.g. a Drake scan; RGB and depth metrics only)")
     p.add_argument("--device", default="cpu")
