@@ -37,7 +37,7 @@ class FusionConfig:
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
     steps: int = 200
     rays_per_batch: int = 2048
-    samples_per_ray: int = 2
+    samples_per_ray: int = 1  # one point at the median of the ray's rendering weights (2 gave the same quality)
     color_rays_per_view: int = 4096
     lr: float = 1e-2
     depth_window: float = 0.008  # half-width (m) of the rendered window around the observed depth
