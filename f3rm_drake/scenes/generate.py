@@ -117,15 +117,15 @@ def layout(objs: list[SceneObject], rng: np.random.Generator, roles: list[str] |
            tries: int = 400) -> list[np.ndarray | None]:
     """Random non-overlapping resting poses X_WO inside the workspace, in order.
 
-    Footprints keep ``CLEARANCE`` apart, and ``TARGET_CLEARANCE`` around targets
-    (room for the hand). A distractor that finds no free spot in ``tries`` gets
+    Footprints keep ``CLEARANCE`` apart, ``TARGET_CLEARANCE`` around targets
+    (room for the hand), or an object's own ``clearance``. A distractor that finds no free spot in ``tries`` gets
     None (the caller leaves it out); a target that finds none is an error."""
     roles = roles or ["distractor"] * len(objs)
     placed: list[tuple[np.ndarray, float]] = []
     poses: list[np.ndarray] = []
     ws_min, ws_max = frames.WORKSPACE_MIN[:2] + 0.01, frames.WORKSPACE_MAX[:2] - 0.01
     for obj, role in zip(objs, roles):
-        margin = TARGET_CLEARANCE if role == "target" else CLEARANCE
+        margin = obj.clearance if obj.clearance is not None else TARGET_CLEARANCE if role == "target" else CLEARANCE
         if obj.mount is not None:
             parent, X_PO = obj.mount
             poses.append(poses[objs.index(parent)] @ X_PO @ transform(None, (0, 0, -DROP)))

@@ -54,7 +54,9 @@ class SceneObject:
     collision geometry is a mesh (drake_models items); ``mount`` = (parent,
     X_PO) places the object on a welded parent instead of on the table;
     ``region`` ((x_min, y_min), (x_max, y_max)) overrides where its centre goes
-    and ``yaw_range`` bounds its random yaw (+-, radians) about the rest pose.
+    and ``yaw_range`` bounds its random yaw (+-, radians) about the rest pose;
+    ``clearance`` (m), when set, is the free room ``layout`` keeps around it
+    instead of its role's default.
     """
 
     category: str
@@ -71,6 +73,7 @@ class SceneObject:
     mount: tuple["SceneObject", np.ndarray] | None = None
     region: tuple[tuple[float, float], tuple[float, float]] | None = None
     yaw_range: float = np.pi
+    clearance: float | None = None
     name: str = ""
 
     def collision_primitives(self) -> list[Primitive]:
@@ -353,6 +356,9 @@ CUP_GRASP_OFFSET = 0.012
 CUP_WALL_PIECES = 16
 #: Cups stand in front of the rack, not so close to the robot that a level grasp folds the arm.
 CUP_REGION = ((0.45, -0.28), (0.55, 0.28))
+#: Free room around a cup: its given pick is a side grasp, so the open hand (8 cm between the
+#: fingers, 20 cm wide) must pass beside it (5 cm left 3 of 10 place scenes without a pick).
+CUP_CLEARANCE = 0.09
 #: A raised base (a stand), so a cup hung on a peg is held high enough to reach level.
 RACK_BASE_HEIGHT = 0.05
 
@@ -395,7 +401,7 @@ def make_cup(rng: np.random.Generator, demo: int | None = None) -> SceneObject:
 
     return SceneObject("cup", desc, {"color": p["color"], "material": p["material"],
                                      "size": "small" if rt * h < 0.0024 else "large"}, [body, rim], mass=0.08,
-                       region=CUP_REGION,
+                       region=CUP_REGION, clearance=CUP_CLEARANCE,
                        frames_O={"rim_center": transform(None, (0, 0, h))}, task_poses=task_poses,
                        dims={"radius": rt, "bottom_radius": rb, "height": h, "wall": t, "bottom": bottom,
                              "grasp_height": z_grasp, "grasp_offset": CUP_GRASP_OFFSET})
