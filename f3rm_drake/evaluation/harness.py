@@ -188,14 +188,20 @@ def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, tria
             new.append(record)
             bar.update()
     else:
+        # a fresh process per trial: a worker's memory grows from trial to trial (one reached
+        # 9 GB after ~17 trials and was killed for memory), and a crash then costs one trial
         ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, max_tasks_per_child=1) as pool:
             futures = {pool.submit(_run_safely, trial_fn, s, out, config): s for s in pending}
-            for future in concurrent.futures.as_completed(futures):
-                record = future.result()
-                atomic_write_json(record_path(out, futures[future]), record)
-                new.append(record)
-                bar.update()
+            try:
+                for future in concurrent.futures.as_completed(futures):
+                    record = future.result()
+                    atomic_write_json(record_path(out, futures[future]), record)
+                    new.append(record)
+                    bar.update()
+            except concurrent.futures.process.BrokenProcessPool as e:
+                raise RuntimeError(f"a trial worker died ({e}; out of memory?); {len(new)} trials finished "
+                                   f"and are kept: rerun the same command to continue") from e
     bar.close()
     return new
 
