@@ -263,7 +263,10 @@ def test_inconsistent_inputs_fail_before_training(scan, features, tmp_path, monk
 TINY_NERF = dict(density_grid=HashEncodingConfig(8, 2, 14, 8, 128), hidden_dim=32,
                  feature_head=HeadConfig(HashEncodingConfig(6, 4, 14, 16, 64), num_frequencies=4),
                  rays_per_batch=256, feature_rays_per_batch=256, render_samples=64, occupancy_resolution=16,
-                 warmup_steps=16, occupancy_every=8, max_image_width=40)
+                 warmup_steps=16, occupancy_every=8, max_image_width=40,
+                 # 60 steps are too few for the default random background (the density must explain
+                 # the whole table first); the benchmark measures the default
+                 background="learned", box_margin=0.0)
 #: Stated CPU target for the tiny scene (40x22 px RGB, 10 training views).
 NERF_STEPS, NERF_MIN_PSNR, NERF_MIN_GAIN = 60, 15.5, 2.0
 
@@ -278,6 +281,14 @@ def test_nerf_reaches_stated_psnr_on_cpu(scan, features):
     assert m["psnr"] >= NERF_MIN_PSNR, m
     assert m["psnr"] >= untrained.metrics["psnr"] + NERF_MIN_GAIN, (m, untrained.metrics)
     assert field.feature(field.bounds.mean(0, keepdim=True)).shape == (1, FEATURE_DIM)
+
+
+def test_nerf_rejects_an_unknown_background(scan):
+    from f3rm_drake.fields.nerf import NerfConfig
+
+    with pytest.raises(ValueError, match="background must be 'random' or 'learned'"):
+        train_field(scan, "density", "nerf", config=NerfConfig(**{**TINY_NERF, "background": "white"}, steps=1),
+                    progress=False)
 
 
 def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -60,8 +61,11 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     train, held = split_frames(len(dataset))
     steps = args.nerf_steps
     overrides = dict(steps=steps, feature_steps=max(steps // 2, 1))
-    if args.nerf_margin is not None:
-        overrides["box_margin"] = args.nerf_margin
+    for item in args.nerf_set:
+        key, _, value = item.partition("=")
+        if key not in {f.name for f in dataclasses.fields(NerfConfig)} or not value:
+            raise SystemExit(f"--nerf-set {item!r}: expected FIELD=VALUE with a NerfConfig field")
+        overrides[key] = json.loads(value) if value[0] in "0123456789-[{tf" else value
     cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
         NerfConfig(max_image_width=args.nerf_width, **overrides)
     clock = {"train": 0.0, "last": time.perf_counter()}
@@ -72,7 +76,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
         now = time.perf_counter()
         clock["train"] += now - clock["last"]
         if step % args.nerf_eval_every == 0 or step == steps:
-            m = evaluate_field(field, dataset, held, None)
+            m = evaluate_field(field, dataset, held, None, max_width=max(dataset.intrinsics.width // 2, 1))
             row = {"step": step, "train_s": clock["train"], "psnr_db": m.get("psnr"),
                    "depth_med_mm": 1000 * m["depth_error_median_m"] if m.get("depth_error_median_m") else None}
             curve.append(row)
@@ -90,7 +94,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     feature_s = time.perf_counter() - clock["last"]
     field.quantize_().eval()
     m = evaluate_field(field, dataset, held, features)
-    print_table(curve, title="nerf held-out metrics during stage 1 (train_s excludes evaluation)")
+    print_table(curve, title="nerf held-out metrics during stage 1 (every 2nd pixel; train_s excludes evaluation)")
     row = {"field": f"nerf ({steps}+{cfg.feature_steps} steps, {args.nerf_width} px)",
            "build_s": clock["train"] + feature_s, "rgb_s_per_step": clock["train"] / max(steps, 1),
            "feature_stage_s": feature_s, "psnr_db": m.get("psnr"),
@@ -117,7 +121,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--nerf-eval-every", type=int, default=100,
                    help="held-out RGB / depth metrics every N nerf steps (time to quality; not counted as training)")
     p.add_argument("--nerf-only", action="store_true", help="only the nerf part")
-    p.add_argument("--nerf-margin", type=float, default=None, help="nerf box margin in x, y (m; NerfConfig.box_margin)")
+    p.add_argument("--nerf-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a NerfConfig field (JSON value), e.g. box_margin=0.2 or background=learned")
     p.add_argument("--nerf-scan", type=Path, default=None,
                    help="train the nerf on this scan instead (e.g. a Drake scan; RGB and depth metrics only)")
     p.add_argument("--device", default="cpu")

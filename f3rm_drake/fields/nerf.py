@@ -52,7 +52,8 @@ class NerfConfig:
     warmup_steps: int = 64  # before the first occupancy update every cell is sampled; then all cells are
     occupancy_warmup_updates: int = 256  # re-evaluated until this step, a random quarter + the occupied after
     density_scale: float = 30.0  # 1/m; sigma = density_scale * exp(raw - 1)
-    box_margin: float = 0.0  # m the NeRF box extends the given bounds in x, y (to hold the table around them)
+    box_margin: float = 0.3  # m the NeRF box extends the given bounds in x, y (to hold the table around them)
+    background: str = "random"  # colour behind the box while training: "random" per ray, or one "learned" colour
     pose_refinement: bool = False
     pose_lr: float = 6e-4
     samples_per_feature_ray: int = 2
@@ -215,6 +216,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     ``on_step(step, field)`` is called after every stage-1 step (e.g. held-out metrics in a benchmark).
     """
     cfg = config or NerfConfig()
+    if cfg.background not in ("random", "learned"):
+        raise ValueError(f"NerfConfig.background must be 'random' or 'learned', not {cfg.background!r}")
     steps = cfg.steps if steps is None else steps
     device = torch.device(device)
     torch.manual_seed(seed)
@@ -267,7 +270,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             X = X.detach()
         o, d, _ = camera_rays(X, intr_s, (cols.float() + 0.5).to(device), (rows.float() + 0.5).to(device))
         r = field.render_rays(o, d, ("rgb",), return_samples=True)
-        rgb = r["rgb"] + (1 - r["accumulation"])[:, None] * torch.sigmoid(field.background)
+        bg = torch.rand(len(o), 3, device=device) if cfg.background == "random" else torch.sigmoid(field.background)
+        rgb = r["rgb"] + (1 - r["accumulation"])[:, None] * bg
         ray_idx, t, weights, delta = r["samples"]
         loss = torch.mean((rgb - target) ** 2)
         if cfg.distortion_weight > 0:
