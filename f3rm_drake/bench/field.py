@@ -65,7 +65,10 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
         key, _, value = item.partition("=")
         if key not in {f.name for f in dataclasses.fields(NerfConfig)} or not value:
             raise SystemExit(f"--nerf-set {item!r}: expected FIELD=VALUE with a NerfConfig field")
-        overrides[key] = json.loads(value) if value[0] in "0123456789-[{tf" else value
+        try:
+            overrides[key] = json.loads(value)
+        except ValueError:  # a bare string, e.g. background=learned
+            overrides[key] = value
     cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
         NerfConfig(max_image_width=args.nerf_width, **overrides)
     clock = {"train": 0.0, "last": time.perf_counter()}

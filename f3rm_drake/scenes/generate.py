@@ -118,8 +118,9 @@ def layout(objs: list[SceneObject], rng: np.random.Generator, roles: list[str] |
     """Random non-overlapping resting poses X_WO inside the workspace, in order.
 
     Footprints keep ``CLEARANCE`` apart, ``TARGET_CLEARANCE`` around targets
-    (room for the hand), or an object's own ``clearance``. A distractor that finds no free spot in ``tries`` gets
-    None (the caller leaves it out); a target that finds none is an error."""
+    (room for the hand), or an object's own ``clearance``. A distractor that
+    finds no free spot in ``tries`` gets None (the caller leaves it out); a
+    target that finds none is an error."""
     roles = roles or ["distractor"] * len(objs)
     placed: list[tuple[np.ndarray, float]] = []
     poses: list[np.ndarray] = []
