@@ -283,12 +283,12 @@ def test_nerf_reaches_stated_psnr_on_cpu(scan, features):
     assert field.feature(field.bounds.mean(0, keepdim=True)).shape == (1, FEATURE_DIM)
 
 
-def test_nerf_rejects_an_unknown_background(scan):
-    from f3rm_drake.fields.nerf import NerfConfig
+def test_nerf_rejects_an_unknown_background():
+    from f3rm_drake.fields.nerf import NerfConfig, cpu_config
 
-    with pytest.raises(ValueError, match="background must be 'random' or 'learned'"):
-        train_field(scan, "density", "nerf", config=NerfConfig(**{**TINY_NERF, "background": "white"}, steps=1),
-                    progress=False)
+    for make in (NerfConfig, cpu_config):
+        with pytest.raises(ValueError, match="background must be 'random' or 'learned'"):
+            make(background="white")
 
 
 def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():

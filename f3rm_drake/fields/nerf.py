@@ -60,6 +60,10 @@ class NerfConfig:
     max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)
     checkpoint_every: int = 500
 
+    def __post_init__(self) -> None:
+        if self.background not in ("random", "learned"):
+            raise ValueError(f"NerfConfig.background must be 'random' or 'learned', not {self.background!r}")
+
 
 def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
     """The paper's NeRF sized for a CPU at a reduced resolution: 1024 rays per step, a density grid
@@ -216,8 +220,6 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     ``on_step(step, field)`` is called after every stage-1 step (e.g. held-out metrics in a benchmark).
     """
     cfg = config or NerfConfig()
-    if cfg.background not in ("random", "learned"):
-        raise ValueError(f"NerfConfig.background must be 'random' or 'learned', not {cfg.background!r}")
     steps = cfg.steps if steps is None else steps
     device = torch.device(device)
     torch.manual_seed(seed)
