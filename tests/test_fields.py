@@ -315,7 +315,8 @@ def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():
 def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
     import f3rm_drake.fields.nerf as nerf
 
-    cfg = nerf.NerfConfig(**{**TINY_NERF, "rays_per_batch": 64}, steps=8, feature_steps=0, checkpoint_every=4)
+    cfg = nerf.NerfConfig(**{**TINY_NERF, "rays_per_batch": 64, "background": "random", "warmup_steps": 2,
+                             "occupancy_every": 2}, steps=8, feature_steps=0, checkpoint_every=4)
     calls = {"n": 0}
     real = nerf.distortion_loss
 
@@ -335,6 +336,10 @@ def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
     train_field(scan, "density", "nerf", out=out, config=cfg, progress=False, evaluate=False, resume=True)
     assert calls["n"] == -100 + 4  # steps 4..7 only
     assert not ckpt.exists() and load_field(out).teacher == "density"
+    monkeypatch.setattr(nerf, "distortion_loss", real)
+    train_field(scan, "density", "nerf", out=tmp_path / "uninterrupted", config=cfg, progress=False, evaluate=False)
+    resumed, uninterrupted = load_field(out).state_dict(), load_field(tmp_path / "uninterrupted").state_dict()
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)  # same rays, backgrounds, cells
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train_field(scan, "density", "nerf", out=tmp_path / "other", config=cfg, progress=False, resume=True)
 

@@ -158,21 +158,22 @@ class NerfField(BoundedField):
 
     @torch.no_grad()
     def update_occupancy(self, alpha_threshold: float, decay: float = 0.95, all_cells: bool = True,
-                         chunk: int = 65536) -> None:
+                         chunk: int = 65536, generator: torch.Generator | None = None) -> None:
         """Instant-NGP's occupancy update: alpha at a jittered point per cell, kept as a decayed maximum.
 
         Evaluates every cell, or (``all_cells=False``) a random quarter plus the occupied ones;
-        a cell is occupied when its value exceeds ``min(alpha_threshold, mean value)``.
+        a cell is occupied when its value exceeds ``min(alpha_threshold, mean value)``. Random
+        numbers come from the CPU ``generator`` (default: torch's), so training can restore them.
         """
         occ, ema = self.occupancy, self.occupancy_alpha.view(-1)
         n = ema.numel()
         if all_cells:
             cells = torch.arange(n, device=ema.device)
         else:
-            random = torch.randint(0, n, (n // 4,), device=ema.device)
+            random = torch.randint(0, n, (n // 4,), generator=generator).to(ema.device)
             cells = torch.unique(torch.cat([random, occ.occupied.view(-1).nonzero().view(-1)]))
         pts = occ.cell_centres(cells)
-        pts = pts + (torch.rand_like(pts) - 0.5) * occ.cell_size
+        pts = pts + (torch.rand(pts.shape, generator=generator).to(pts) - 0.5) * occ.cell_size
         alpha = torch.cat([1 - torch.exp(-self.density(pts[s:s + chunk]) * self.render_step)
                            for s in range(0, len(pts), chunk)])
         ema[cells] = torch.maximum(ema[cells] * decay, alpha)
@@ -257,12 +258,14 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if pose_opt is not None and state.get("pose_opt"):
             pose_opt.load_state_dict(state["pose_opt"])
         start = int(state["step"])
-    gen = torch.Generator().manual_seed(seed + start)
+    gen = torch.Generator().manual_seed(seed)
+    if resume and "rng" in state:  # the random stream as it was: a resumed run equals an uninterrupted one
+        gen.set_state(state["rng"])
     bar = tqdm(range(start, steps), desc="nerf rgb", disable=not progress, initial=start, total=steps)
     for step in bar:
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
             field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay,
-                                   all_cells=step < cfg.occupancy_warmup_updates)
+                                   all_cells=step < cfg.occupancy_warmup_updates, generator=gen)
         fi = torch.randint(0, len(frames), (cfg.rays_per_batch,), generator=gen)
         px = torch.randint(0, w * h, (cfg.rays_per_batch,), generator=gen)
         rows, cols = px // w, px % w
@@ -272,7 +275,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             X = X.detach()
         o, d, _ = camera_rays(X, intr_s, (cols.float() + 0.5).to(device), (rows.float() + 0.5).to(device))
         r = field.render_rays(o, d, ("rgb",), return_samples=True)
-        bg = torch.rand(len(o), 3, device=device) if cfg.background == "random" else torch.sigmoid(field.background)
+        bg = torch.rand(len(o), 3, generator=gen).to(device) if cfg.background == "random" else \
+            torch.sigmoid(field.background)
         rgb = r["rgb"] + (1 - r["accumulation"])[:, None] * bg
         ray_idx, t, weights, delta = r["samples"]
         loss = torch.mean((rgb - target) ** 2)
@@ -292,11 +296,11 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
             buf = io.BytesIO()
             torch.save({"step": step + 1, "field": field.state_dict(), "occupancy_alpha": field.occupancy_alpha,
-                        "poses": poses.state_dict(),
+                        "poses": poses.state_dict(), "rng": gen.get_state(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
     if steps > 0:
-        field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay)
+        field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay, generator=gen)
     if features is not None and cfg.feature_steps > 0:
         _distill_features(field, dataset, frames, features, poses, cfg, device, progress, seed)
     if ckpt is not None and ckpt.is_file():
