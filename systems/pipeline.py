@@ -45,10 +45,13 @@ class PipelineConfig:
     #: Overrides of ``fields.fusion.FusionConfig`` (fusion field only).
     fusion: dict = dataclasses.field(default_factory=lambda: {"color_rays_per_view": 1024})
     device: str = "cpu"
-    #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
-    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64})
+    #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language). 32 rotations per
+    #: voxel, not the paper's 8: only the best 256 proposals are optimised on a CPU, and with 8
+    #: sim-oracle mug-handle grasps went to the lip though the handle pose cost less.
+    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64,
+                                                                 "rotations_per_voxel": 32})
     language: dict = dataclasses.field(default_factory=lambda: {"steps": 60, "max_poses": 256,
-                                                                "min_poses": 64})
+                                                                "min_poses": 64, "rotations_per_voxel": 32})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 

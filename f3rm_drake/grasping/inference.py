@@ -50,10 +50,9 @@ class InferenceConfig:
 
     ``max_poses`` and ``min_poses`` size the optimisation to a 2-core CPU; on a
     GPU the public code's 2048 minimum is affordable (``min_poses=2048``).
-    ``rotations_per_voxel`` is 32, not the paper's 8: the public code optimises
-    every proposal, this only the best ``max_poses``, so it draws more rotations to
-    choose them from (with 8, sim-oracle mug-handle grasps went to the lip although
-    the handle pose cost less: -0.65 vs -0.76 and -0.68 vs -0.88; see docs/grasping.md).
+    The public code optimises every proposal; with only the best ``max_poses``
+    optimised, more ``rotations_per_voxel`` (the evaluation pipeline uses 32) find
+    optima that the paper's 8 miss, at ~4x the proposal time (docs/grasping.md).
     ``collision_before_optimisation``: keep the best ``max_poses`` proposals
     whose hand is free (else the best, free or not).
     ``feature_cache``: optimise against f_alpha cached at the voxels and
@@ -66,7 +65,7 @@ class InferenceConfig:
     workspace: tuple = (tuple(WORKSPACE_MIN), tuple(WORKSPACE_MAX))
     alpha_free: float = 0.1
     similarity_keep_fraction: float = 0.2
-    rotations_per_voxel: int = 32
+    rotations_per_voxel: int = 8
     max_poses: int = 256
     steps: int = 50
     lr: float = 5e-3
