@@ -85,10 +85,15 @@ class OccupancyGrid(torch.nn.Module):
         return self.bounds[0] + (ijk + 0.5) / res * (self.bounds[1] - self.bounds[0])
 
 
+#: Samples start this far (m) from the camera (nerfstudio's nerfacto near plane). Density the
+#: training views leave unconstrained next to a held-out camera would otherwise veil its view.
+NEAR_PLANE = 0.05
+
+
 def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, grid: OccupancyGrid, step: float,
                 t_min: torch.Tensor | None = None, t_max: torch.Tensor | None = None,
-                near: float = 0.02) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Packed samples in occupied cells, spaced ``step`` (m), within [t_min, t_max].
+                near: float = NEAR_PLANE) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Packed samples in occupied cells, spaced ``step`` (m), within [max(near, t_min), t_max].
 
     The ray is first walked at the cell size; each occupied coarse sample is split
     into ``round(cell / step)`` fine samples. Returns ``ray_idx`` (S,), ``t`` (S,)
