@@ -29,6 +29,11 @@ from f3rm_drake.systems.execution import ExecutionConfig, TrialOutcome, execute_
 STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")
 
 
+#: Proposal rotations per voxel, not the paper's 8: only the best 256 proposals are optimised
+#: on a CPU, and with 8 sim-oracle mug-handle grasps went to the lip though the handle pose cost less.
+ROTATIONS_PER_VOXEL = 32
+
+
 @dataclasses.dataclass
 class PipelineConfig:
     """Sizes of every stage (defaults: the demo's and the evaluation's, sized for a 2-core CPU)."""
@@ -45,13 +50,11 @@ class PipelineConfig:
     #: Overrides of ``fields.fusion.FusionConfig`` (fusion field only).
     fusion: dict = dataclasses.field(default_factory=lambda: {"color_rays_per_view": 1024})
     device: str = "cpu"
-    #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language). 32 rotations per
-    #: voxel, not the paper's 8: only the best 256 proposals are optimised on a CPU, and with 8
-    #: sim-oracle mug-handle grasps went to the lip though the handle pose cost less.
+    #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64,
-                                                                 "rotations_per_voxel": 32})
-    language: dict = dataclasses.field(default_factory=lambda: {"steps": 60, "max_poses": 256,
-                                                                "min_poses": 64, "rotations_per_voxel": 32})
+                                                                 "rotations_per_voxel": ROTATIONS_PER_VOXEL})
+    language: dict = dataclasses.field(default_factory=lambda: {"steps": 60, "max_poses": 256, "min_poses": 64,
+                                                                "rotations_per_voxel": ROTATIONS_PER_VOXEL})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 

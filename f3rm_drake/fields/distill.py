@@ -60,8 +60,9 @@ def _cat(sets: list[RaySet]) -> RaySet:
 def feature_rays(dataset: ScanDataset, frames: list[int], features: FeatureMaps, with_depth: bool) -> RaySet:
     """One ray per teacher feature cell of each frame (patch resolution), target = the cell's feature."""
     u, v = features.pixel_centres()
-    sets = [_frame_rays(dataset, i, u, v, torch.tensor(features.features[i], dtype=torch.float16)  # a copy: the
-                        .reshape(-1, features.feature_dim), with_depth) for i in frames]  # cache is read-only
+    # torch.tensor copies: the cached maps are a read-only memmap
+    sets = [_frame_rays(dataset, i, u, v, torch.tensor(features.features[i], dtype=torch.float16)
+                        .reshape(-1, features.feature_dim), with_depth) for i in frames]
     return _cat(sets)
 
 
