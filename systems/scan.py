@@ -63,6 +63,7 @@ from f3rm_drake.scan_path import (
     pose_noise_transforms,
 )
 from f3rm_drake.scenes import SCENE_FILE
+from f3rm_drake.scenes.labels import static_scene_mask
 from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.selfie_stick import (
     FINGER_GRIP_POSITION,
@@ -503,7 +504,7 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
     with ScanWriter(out, intrinsics, overwrite=overwrite) as writer:
         def write(capture: Capture) -> None:
             writer.add_frame(capture.rgb, capture.X_WC @ X_CN[len(X_true)], depth_m=capture.depth,
-                             labels=capture.labels)
+                             labels=capture.labels, mask=static_scene_mask(capture.labels))
             X_true.append(capture.X_WC)
             if meshcat is not None:
                 points.append(view_points(capture, intrinsics))

@@ -260,6 +260,88 @@ def test_inconsistent_inputs_fail_before_training(scan, features, tmp_path, monk
         train_field(scan, features, "voxels", progress=False)
 
 
+MAGENTA_BGR = (255, 0, 255)
+
+
+def _masked_copy(scan, out, features: FeatureMaps, zero_depth: bool = False):
+    """A copy of ``scan`` in which a quarter of each frame, at a different place per frame (like
+    the robot moving between views), is magenta and masked; with ``zero_depth`` it has no mask
+    and no depth there instead. Also returns the features with those cells set to one poison
+    vector (the features of a copy: the fixture's are shared)."""
+    shutil.copytree(scan, out)
+    meta = json.loads((out / "transforms.json").read_text())
+    (out / "masks").mkdir(exist_ok=True)
+    rng = np.random.default_rng(0)
+    feats = np.array(features.features)
+    poison = np.full(features.feature_dim, 3.0 * float(np.abs(feats).max()), dtype=feats.dtype)
+    u, v = features.pixel_centres()
+    for i, frame in enumerate(meta["frames"]):
+        depth = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED)
+        h, w = depth.shape
+        keep = np.ones((h, w), dtype=bool)
+        r0, c0 = rng.integers(0, h // 2), rng.integers(0, w // 2)
+        keep[r0:r0 + h // 2, c0:c0 + w // 2] = False
+        if zero_depth:
+            depth[~keep] = 0
+            cv2.imwrite(str(out / frame["depth_file_path"]), depth)
+            continue
+        img = cv2.imread(str(out / frame["file_path"]))
+        img[~keep] = MAGENTA_BGR
+        cv2.imwrite(str(out / frame["file_path"]), img)
+        frame["mask_path"] = f"masks/{i:05d}.png"
+        cv2.imwrite(str(out / frame["mask_path"]), keep.astype(np.uint8) * 255)
+        feats[i][~keep[v.astype(int), u.astype(int)]] = poison
+    (out / "transforms.json").write_text(json.dumps(meta))
+    return out, FeatureMaps(feats, features.cell_to_pixel, features.teacher, features.feature_dim,
+                            features.image_size)
+
+
+def test_masked_pixels_supervise_nothing_in_fusion(scan, features, tmp_path):
+    from f3rm_drake.fields.fusion import integrate_tsdf
+    from f3rm_drake.fields.training import field_bounds
+
+    masked, poisoned = _masked_copy(scan, tmp_path / "masked", features)
+    ds = ScanDataset.load(masked)
+    assert ds.has_masks and 0.7 < ds.load_mask(3).mean() < 0.8
+    assert (ds.load_image(3)[~ds.load_mask(3)] == (255, 0, 255)).all()
+    # the TSDF integrates exactly what a scan without those depth pixels gives
+    zeroed, _ = _masked_copy(scan, tmp_path / "zeroed", features, zero_depth=True)
+    frames, bounds = list(range(len(ds))), field_bounds(ds)
+    sdf_masked, _ = integrate_tsdf(ds, frames, bounds, 0.004, 3.0, 3.0)
+    sdf_zeroed, _ = integrate_tsdf(ScanDataset.load(zeroed), frames, bounds, 0.004, 3.0, 3.0)
+    np.testing.assert_array_equal(sdf_masked, sdf_zeroed)
+    # colour and features are distilled from the unmasked pixels only: the clean scene's quality
+    # (depth within the issue's 5 mm: a quarter of the 10 training views' depth is gone)
+    m = train_field(masked, poisoned, "fusion", config=SMALL_FUSION, progress=False).metrics
+    quality = {k: m[k] for k in ("depth_error_median_m", "psnr", "feature_cosine_mean")}
+    assert m["depth_error_median_m"] < 0.005 and m["psnr"] > 24.0 and m["feature_cosine_mean"] > 0.9, quality
+
+
+def test_nerf_trains_on_unmasked_pixels_only(scan, features, tmp_path):
+    from f3rm_drake.fields.nerf import NerfConfig
+
+    masked, _ = _masked_copy(scan, tmp_path / "masked", features)
+    field = train_field(masked, "density", "nerf", config=NerfConfig(**TINY_NERF, steps=NERF_STEPS),
+                        progress=False)
+    assert field.metrics["psnr"] >= NERF_MIN_PSNR, field.metrics
+
+
+def test_nerf_pose_refinement_trains_on_a_masked_scan(scan, features, tmp_path):
+    from f3rm_drake.fields.nerf import NerfConfig
+
+    masked, poisoned = _masked_copy(scan, tmp_path / "masked", features)
+    cfg = NerfConfig(**TINY_NERF, steps=20, feature_steps=10, pose_refinement=True)
+    m = train_field(masked, poisoned, "nerf", config=cfg, progress=False).metrics  # stage 2 from refined poses
+    assert np.isfinite(m["psnr"]) and m["feature_cosine_mean"] > 0.5, m
+
+
+def test_a_mask_of_the_wrong_size_fails_clearly(scan, features, tmp_path):
+    masked, _ = _masked_copy(scan, tmp_path / "masked", features)
+    cv2.imwrite(str(masked / "masks" / "00003.png"), np.full((10, 20), 255, np.uint8))
+    with pytest.raises(ValueError, match="00003.png is 20x10 but the scan's intrinsics say 160x90"):
+        train_field(masked, "density", "fusion", config=SMALL_FUSION, progress=False)
+
+
 TINY_NERF = dict(density_grid=HashEncodingConfig(8, 2, 14, 8, 128), hidden_dim=32,
                  feature_head=HeadConfig(HashEncodingConfig(6, 4, 14, 16, 64), num_frequencies=4),
                  rays_per_batch=256, feature_rays_per_batch=256, render_samples=64, occupancy_resolution=16,

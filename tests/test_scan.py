@@ -12,7 +12,7 @@ from f3rm_drake import cli
 from f3rm_drake.data.scan import ScanDataset, backproject_depth
 from f3rm_drake.scan_path import ScanPathConfig, d415_intrinsics, helical_scan_poses, look_at
 from f3rm_drake.systems.scan import Capture, ScanUnreachableError, fuse_points, run_scan, view_points
-from f3rm_drake.systems.world import ROBOT_LABEL, TABLE_LABEL
+from f3rm_drake.systems.world import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
 
 
 def _project(points_W, intr, X_WC):
@@ -98,6 +98,14 @@ def test_scan_format_round_trips_and_matches_ground_truth(tiny_scan):
     ids = set(np.unique(labels).tolist())
     assert TABLE_LABEL in ids and ids <= set(map(int, gt["labels"]))
     assert 0.2 < np.median(depth[depth > 0]) < 2.0
+    # the masks leave out the moving robot and the background at infinity, and keep the scene
+    robot_seen = 0
+    for i in range(len(ds)):
+        labels, mask = ds.load_labels(i), ds.load_mask(i)
+        robot_seen += int((labels == ROBOT_LABEL).sum())
+        assert not mask[(labels == ROBOT_LABEL) | (labels == BACKGROUND_LABEL)].any()
+        assert mask[labels == TABLE_LABEL].all() and mask[labels >= FIRST_OBJECT_LABEL].all()
+    assert robot_seen > 0
 
 
 def test_every_object_is_seen_in_at_least_20_of_50_views(tiny_scan, tmp_path):

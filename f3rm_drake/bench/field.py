@@ -132,6 +132,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--skip-nerf", action="store_true")
     args = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="f3rm_bench_field_"))
+    if args.nerf_only and args.nerf_scan is not None:
+        nerf_scan = ScanDataset.load(args.nerf_scan)
+        desc = f"{len(nerf_scan)} views {nerf_scan.intrinsics.width}x{nerf_scan.intrinsics.height}"
+        print_table([_bench_nerf(args, nerf_scan, None, tmp)],
+                    title=f"nerf benchmark ({args.nerf_scan}: {desc}, device {args.device})")
+        return 0
     if args.scan is None:
         scan = write_synthetic_scan(tmp / "scan", args.views, args.width, args.height)
         dataset = ScanDataset.load(scan)

@@ -6,13 +6,16 @@ Layout of a scan directory (format version 1)::
     images/frame_00000.png RGB, 8-bit
     depth/frame_00000.png  depth, 16-bit unsigned, millimetres, 0 = no return
     labels/frame_00000.png render labels, 16-bit unsigned (ids in ground_truth.json)
+    masks/frame_00000.png  8-bit, 0 = not of the static scene (ignored in training), 255 = use
     ground_truth.json      simulation ground truth (optional for real scans)
     features/              teacher feature caches (written by ``f3rm-drake features``)
 
 ``transforms.json`` holds shared pinhole intrinsics (``fl_x, fl_y, cx, cy,
 w, h``, ``camera_model: OPENCV``) and ``frames``, each with ``file_path``,
 ``transform_matrix`` (camera-to-world, OpenGL convention, as nerfstudio) and
-optionally ``depth_file_path`` and ``label_file_path``. Extra keys:
+optionally ``depth_file_path``, ``label_file_path`` and ``mask_path`` (nerfstudio's
+key: pixels where the mask is 0 supervise nothing; simulated scans mask the robot and
+the background beyond the table). Extra keys:
 ``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``f3rm_drake_version``
 and ``world_from_nerf`` (4x4; maps the nerfstudio world to the robot base
 frame W; identity for simulated scans, supply it for real scans).
@@ -94,6 +97,7 @@ class Frame:
     X_WC: np.ndarray
     depth_path: Path | None = None
     label_path: Path | None = None
+    mask_path: Path | None = None
 
 
 class ScanDataset:
@@ -123,6 +127,10 @@ class ScanDataset:
     @property
     def has_labels(self) -> bool:
         return bool(self.frames) and all(f.label_path is not None for f in self.frames)
+
+    @property
+    def has_masks(self) -> bool:
+        return any(f.mask_path is not None for f in self.frames)
 
     @property
     def poses(self) -> np.ndarray:
@@ -161,7 +169,7 @@ class ScanDataset:
                                  "finite rigid 4x4 transform")
             X_WC = opengl_to_opencv(world_from_nerf @ X_nerf)
             paths = {}
-            for key in ("file_path", "depth_file_path", "label_file_path"):
+            for key in ("file_path", "depth_file_path", "label_file_path", "mask_path"):
                 if fr.get(key) is None:
                     paths[key] = None
                     continue
@@ -171,7 +179,8 @@ class ScanDataset:
                 paths[key] = p
             if paths["file_path"] is None:
                 raise ValueError(f"frame {i}: no file_path")
-            frames.append(Frame(paths["file_path"], X_WC, paths["depth_file_path"], paths["label_file_path"]))
+            frames.append(Frame(paths["file_path"], X_WC, paths["depth_file_path"], paths["label_file_path"],
+                                paths["mask_path"]))
         gt_path = root / GROUND_TRUTH
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
         return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt)
@@ -193,6 +202,13 @@ class ScanDataset:
             raise ValueError(f"scan {self.root} has no label images")
         return self._read(self.frames[i].label_path, cv2.IMREAD_UNCHANGED, "labels").astype(np.int32)
 
+    def load_mask(self, i: int) -> np.ndarray:
+        """(H, W) bool: True where pixel ``i`` supervises training (all True without a mask)."""
+        if self.frames[i].mask_path is None:
+            return np.ones((self.intrinsics.height, self.intrinsics.width), dtype=bool)
+        mask = self._read(self.frames[i].mask_path, cv2.IMREAD_GRAYSCALE, "mask")
+        return mask > 0
+
     def _read(self, path: Path, flags: int, what: str) -> np.ndarray:
         """Reads one image file of this scan, checking it decodes and has the scan's size."""
         img = cv2.imread(str(path), flags)
@@ -207,6 +223,8 @@ class ScanDataset:
             self.load_image(i)
             if self.frames[i].depth_path is not None:
                 self.load_depth(i)
+            if self.frames[i].mask_path is not None:
+                self.load_mask(i)
 
     def _check_size(self, img: np.ndarray, path: Path) -> None:
         h, w = img.shape[:2]
@@ -237,7 +255,7 @@ class ScanWriter:
     def __enter__(self) -> "ScanWriter":
         self._ctx = atomic_directory(self.out, overwrite=self.overwrite)
         self._tmp = self._ctx.__enter__()
-        for sub in ("images", "depth", "labels"):
+        for sub in ("images", "depth", "labels", "masks"):
             (self._tmp / sub).mkdir()
         return self
 
@@ -248,8 +266,9 @@ class ScanWriter:
         return self._tmp
 
     def add_frame(self, rgb: np.ndarray, X_WC: np.ndarray, depth_m: np.ndarray | None = None,
-                  labels: np.ndarray | None = None) -> None:
-        """Writes one view. ``rgb`` (H, W, 3) uint8, ``X_WC`` OpenCV camera-to-world."""
+                  labels: np.ndarray | None = None, mask: np.ndarray | None = None) -> None:
+        """Writes one view. ``rgb`` (H, W, 3) uint8, ``X_WC`` OpenCV camera-to-world,
+        ``mask`` (H, W) bool, False where pixels are not of the static scene."""
         assert self._tmp is not None, "use ScanWriter as a context manager"
         h, w = rgb.shape[:2]
         if (w, h) != (self.intrinsics.width, self.intrinsics.height):
@@ -268,6 +287,11 @@ class ScanWriter:
         if labels is not None:
             cv2.imwrite(str(self._tmp / "labels" / name), np.asarray(labels).astype(np.uint16))
             entry["label_file_path"] = f"labels/{name}"
+        if mask is not None:
+            if np.shape(mask) != (h, w):
+                raise ValueError(f"mask is {np.shape(mask)}, the frame is {(h, w)}")
+            cv2.imwrite(str(self._tmp / "masks" / name), np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8))
+            entry["mask_path"] = f"masks/{name}"
         self._frames.append(entry)
 
     def __exit__(self, exc_type, exc, tb) -> bool:

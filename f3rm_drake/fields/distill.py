@@ -39,8 +39,9 @@ class RaySet:
 
 
 def _frame_rays(dataset: ScanDataset, i: int, u: np.ndarray, v: np.ndarray, targets: torch.Tensor,
-                with_depth: bool) -> RaySet:
-    o, d, z_per_t = camera_rays(dataset.frames[i].X_WC, dataset.intrinsics,
+                with_depth: bool, X_WC: np.ndarray | None = None) -> RaySet:
+    X_WC = dataset.frames[i].X_WC if X_WC is None else X_WC
+    o, d, z_per_t = camera_rays(X_WC, dataset.intrinsics,
                                 torch.as_tensor(u, dtype=torch.float32), torch.as_tensor(v, dtype=torch.float32))
     depth_t = None
     if with_depth:
@@ -57,22 +58,32 @@ def _cat(sets: list[RaySet]) -> RaySet:
                   None if sets[0].depth_t is None else torch.cat([s.depth_t for s in sets]))
 
 
-def feature_rays(dataset: ScanDataset, frames: list[int], features: FeatureMaps, with_depth: bool) -> RaySet:
-    """One ray per teacher feature cell of each frame (patch resolution), target = the cell's feature."""
-    u, v = features.pixel_centres()
-    # torch.tensor copies: the cached maps are a read-only memmap
-    sets = [_frame_rays(dataset, i, u, v, torch.tensor(features.features[i], dtype=torch.float16)
-                        .reshape(-1, features.feature_dim), with_depth) for i in frames]
+def feature_rays(dataset: ScanDataset, frames: list[int], features: FeatureMaps, with_depth: bool,
+                 poses: np.ndarray | None = None) -> RaySet:
+    """One ray per teacher feature cell of each frame (patch resolution) whose centre pixel is
+    unmasked, target = the cell's feature. ``poses``: (F, 4, 4) camera-to-world of ``frames``
+    (e.g. refined ones; default the scan's)."""
+    u, v = (c.reshape(-1) for c in features.pixel_centres())
+    rows = np.clip(np.floor(v).astype(int), 0, dataset.intrinsics.height - 1)
+    cols = np.clip(np.floor(u).astype(int), 0, dataset.intrinsics.width - 1)
+    sets = []
+    for n, i in enumerate(frames):
+        keep = dataset.load_mask(i)[rows, cols]
+        # torch.tensor copies: the cached maps are a read-only memmap
+        targets = torch.tensor(features.features[i], dtype=torch.float16).reshape(-1, features.feature_dim)
+        sets.append(_frame_rays(dataset, i, u[keep], v[keep], targets[torch.from_numpy(keep)], with_depth,
+                                None if poses is None else poses[n]))
     return _cat(sets)
 
 
 def pixel_rays(dataset: ScanDataset, frames: list[int], per_view: int, generator: np.random.Generator,
                with_depth: bool) -> RaySet:
-    """``per_view`` random pixels of each frame, target = RGB in [0, 1]."""
-    w, h = dataset.intrinsics.width, dataset.intrinsics.height
+    """``per_view`` random unmasked pixels of each frame, target = RGB in [0, 1]."""
+    w = dataset.intrinsics.width
     sets = []
     for i in frames:
-        flat = generator.choice(w * h, size=min(per_view, w * h), replace=False)
+        kept = np.flatnonzero(dataset.load_mask(i))
+        flat = generator.choice(kept, size=min(per_view, kept.size), replace=False)
         rows, cols = flat // w, flat % w
         rgb = torch.from_numpy(dataset.load_image(i)[rows, cols].astype(np.float32) / 255.0)
         sets.append(_frame_rays(dataset, i, cols + 0.5, rows + 0.5, rgb, with_depth))

@@ -45,7 +45,7 @@ class FusionConfig:
 
 def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, voxel: float,
                    trunc_voxels: float, depth_max: float, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """TSDF of the depth images ``frames`` on a dense grid over ``bounds``.
+    """TSDF of the depth images ``frames`` on a dense grid over ``bounds`` (masked pixels left out).
 
     Returns (sdf (Nz, Ny, Nx) float32 in units of the truncation distance, in [-1, 1];
     grid bounds (2, 3), the world positions of the first and last grid points).
@@ -61,7 +61,8 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
         device=o3c.Device("CPU:0"))
     K = o3c.Tensor(dataset.intrinsics.K, dtype=o3c.float64)
     for i in tqdm(frames, desc="tsdf", disable=not progress, leave=False):
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(dataset.load_depth(i))))
+        masked_depth = np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0).astype(np.float32)
+        depth = o3d.t.geometry.Image(o3c.Tensor(masked_depth))
         extrinsic = o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64)
         blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, depth_max, trunc_voxels)
         vbg.integrate(blocks, depth, K, extrinsic, 1.0, depth_max, trunc_voxels)

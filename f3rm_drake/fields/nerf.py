@@ -1,6 +1,6 @@
 """The ``nerf`` field: a hash-grid RGB NeRF (nerfacto-like), then a distilled feature field.
 
-Stage 1 fits density and colour to the scan's images (4096 rays per batch, Adam
+Stage 1 fits density and colour to the scan's unmasked pixels (4096 rays per batch, Adam
 lr 1e-2, distortion loss, an occupancy grid for empty-space skipping, optional
 SO3xR3 camera refinement). Stage 2 freezes the geometry and distils the teacher
 into the feature head with one ray per feature cell (the intrinsics rescaled to
@@ -200,11 +200,11 @@ class PoseRefinement(torch.nn.Module):
         self.delta = torch.nn.Parameter(torch.zeros(poses.shape[0], 6))
 
     def forward(self, frame_idx: torch.Tensor) -> torch.Tensor:
-        X = self.poses[frame_idx].clone()
+        X = self.poses[frame_idx]
         d = self.delta[frame_idx]
-        X[:, :3, :3] = X[:, :3, :3] @ so3_exp(d[:, :3])
-        X[:, :3, 3] = X[:, :3, 3] + d[:, 3:]
-        return X
+        R = X[:, :3, :3] @ so3_exp(d[:, :3])
+        t = X[:, :3, 3:] + d[:, 3:, None]
+        return torch.cat([torch.cat([R, t], 2), X[:, 3:]], 1)  # out of place: autograd needs R's inputs
 
 
 def _checkpoint_path(out: Path) -> Path:
@@ -240,7 +240,13 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     import cv2
 
     images = torch.from_numpy(np.stack([cv2.resize(dataset.load_image(i), (w, h), interpolation=cv2.INTER_AREA)
-                                        for i in frames]))  # (F, h, w, 3) uint8
+                                        for i in frames])).reshape(-1, 3)  # (F * h * w, 3) uint8
+    # rays are drawn among the pixels wholly inside their frame's mask
+    kept = torch.from_numpy(np.flatnonzero(np.stack([
+        cv2.resize(dataset.load_mask(i).astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_AREA) == 255
+        for i in frames]))).to(torch.int32)
+    if kept.numel() == 0:
+        raise ValueError(f"the masks of scan {dataset.root} leave no pixel to train the nerf on")
     poses = PoseRefinement(torch.as_tensor(np.stack([dataset.frames[i].X_WC for i in frames]))).to(device)
     params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
     opt = make_optimizer(params, cfg.lr)
@@ -266,10 +272,9 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
             field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay,
                                    all_cells=step < cfg.occupancy_warmup_updates, generator=gen)
-        fi = torch.randint(0, len(frames), (cfg.rays_per_batch,), generator=gen)
-        px = torch.randint(0, w * h, (cfg.rays_per_batch,), generator=gen)
-        rows, cols = px // w, px % w
-        target = images[fi, rows, cols].to(device).float() / 255.0
+        pixel = kept[torch.randint(0, kept.numel(), (cfg.rays_per_batch,), generator=gen)].long()
+        fi, rows, cols = pixel // (w * h), pixel % (w * h) // w, pixel % w
+        target = images[pixel].to(device).float() / 255.0
         X = poses(fi.to(device))
         if pose_opt is None:
             X = X.detach()
@@ -312,16 +317,11 @@ def _distill_features(field: NerfField, dataset: ScanDataset, frames: list[int],
                       poses: PoseRefinement, cfg: NerfConfig, device: torch.device, progress: bool,
                       seed: int) -> None:
     """Stage 2: the teacher at patch resolution, geometry frozen, one ray per feature cell."""
-    rays = feature_rays(dataset, frames, features, with_depth=False)
-    if cfg.pose_refinement:  # re-cast the rays from the refined poses
-        u, v = features.pixel_centres()
-        n_cells = u.size
-        fi = torch.arange(len(frames)).repeat_interleave(n_cells)
-        uu = torch.as_tensor(np.tile(u.reshape(-1), len(frames)), dtype=torch.float32)
-        vv = torch.as_tensor(np.tile(v.reshape(-1), len(frames)), dtype=torch.float32)
+    refined = None
+    if cfg.pose_refinement:  # cast the rays from the refined poses
         with torch.no_grad():
-            o, d, _ = camera_rays(poses(fi.to(device)).cpu(), dataset.intrinsics, uu, vv)
-        rays.origins, rays.dirs = o.contiguous(), d.contiguous()
+            refined = poses(torch.arange(len(frames), device=device)).cpu().double().numpy()
+    rays = feature_rays(dataset, frames, features, with_depth=False, poses=refined)
     for p in field.parameters():
         p.requires_grad_(False)
     pts, kept = surface_samples(field, rays, cfg.samples_per_feature_ray)

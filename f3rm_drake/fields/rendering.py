@@ -99,7 +99,7 @@ def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, grid: OccupancyGrid, 
     into ``round(cell / step)`` fine samples. Returns ``ray_idx`` (S,), ``t`` (S,)
     and the fine spacing ``delta``.
     """
-    tn, tf = ray_aabb(origins, dirs, grid.bounds)
+    tn, tf = ray_aabb(origins.detach(), dirs.detach(), grid.bounds)  # sample distances are constants
     tn = tn.clamp(min=near)
     if t_min is not None:
         tn = torch.maximum(tn, t_min)

@@ -124,6 +124,7 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
     with depth, PSNR counts pixels whose true surface is inside the field's box
     (``psnr_all`` counts all) and the depth error those inside the workspace;
     feature cosine is over teacher cells whose true surface is inside the box.
+    Masked pixels (the scan's ``mask_path``) count nowhere.
     """
     if not frames:
         return {"heldout_frames": []}
@@ -138,13 +139,14 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
         r = field.render_pixels(X_WC, intr, u, v, ("rgb", "depth"))
         rows, cols = (v.numpy() - 0.5).astype(int), (u.numpy() - 0.5).astype(int)
         gt_rgb = torch.from_numpy(dataset.load_image(i)[rows, cols].astype(np.float32) / 255.0)
+        unmasked = dataset.load_mask(i)[rows, cols]
         se = ((r["rgb"].cpu().clamp(0, 1) - gt_rgb) ** 2).mean(-1)
-        se_all.append(se.reshape(-1))
+        se_all.append(se[torch.from_numpy(unmasked)])
         if dataset.frames[i].depth_path is not None:
             gt_d = dataset.load_depth(i)[rows, cols]
             pts = _backproject(X_WC, intr, u.numpy(), v.numpy(), gt_d)
-            in_box = (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
-            in_ws = (gt_d > 0) & np.all((pts >= ws[0]) & (pts <= ws[1]), -1)
+            in_box = unmasked & (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
+            in_ws = unmasked & (gt_d > 0) & np.all((pts >= ws[0]) & (pts <= ws[1]), -1)
             se_box.append(se[torch.from_numpy(in_box)])
             depth_err.append(np.abs(r["depth"].cpu().numpy() - gt_d)[in_ws])
         if features is not None and field.teacher not in BASELINE_TEACHERS:
@@ -152,13 +154,15 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
             fu_t, fv_t = torch.as_tensor(fu, dtype=torch.float32), torch.as_tensor(fv, dtype=torch.float32)
             rf = field.render_pixels(X_WC, intr, fu_t, fv_t, ("feature", "accumulation"))
             c = _cosine(rf["feature"].cpu(), torch.from_numpy(np.asarray(features.features[i], dtype=np.float32)))
+            f_rows = np.clip(fv.astype(int), 0, intr.height - 1)
+            f_cols = np.clip(fu.astype(int), 0, intr.width - 1)
+            mask = dataset.load_mask(i)[f_rows, f_cols]
             if dataset.frames[i].depth_path is not None:
-                d = dataset.load_depth(i)
-                gt_d = d[np.clip(fv.astype(int), 0, d.shape[0] - 1), np.clip(fu.astype(int), 0, d.shape[1] - 1)]
+                gt_d = dataset.load_depth(i)[f_rows, f_cols]
                 pts = _backproject(X_WC, intr, fu, fv, gt_d)
-                mask = (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
+                mask &= (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
             else:
-                mask = rf["accumulation"].cpu().numpy() > 0.5
+                mask &= rf["accumulation"].cpu().numpy() > 0.5
             cos.append(c[torch.from_numpy(mask)])
     psnr = lambda se: float(-10 * torch.log10(torch.cat(se).mean().clamp(min=1e-10))) if se else None  # noqa: E731
     out: dict[str, Any] = {"heldout_frames": frames, "eval_stride": stride,
