@@ -34,6 +34,7 @@ from f3rm_drake.io import read_json
 from f3rm_drake.scenes.generate import DIRECTIVES_FILE, SCENE_FILE, SCENE_FORMAT, SCENE_VERSION
 from f3rm_drake.scenes.labels import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
 from f3rm_drake.scenes.sdf import BODY_LINK, SCENE_PACKAGE
+from f3rm_drake.scenes.textures import table_texture_file
 from f3rm_drake.systems.drake_models import ENV_VAR, PANDA_URL, make_parser
 
 #: Render labels (saved in scan label images): 0 background, 50 table top,
@@ -46,6 +47,10 @@ __all__ = ["BACKGROUND_LABEL", "FIRST_OBJECT_LABEL", "ROBOT_LABEL", "TABLE_LABEL
 TABLE_MIN = np.array([-0.35, -0.75, -0.05])
 TABLE_MAX = np.array([1.05, 0.75, 0.0])
 TABLE_RGBA = (0.62, 0.47, 0.33, 1.0)
+#: Mean colour of the table's wood texture (cameras see the texture, Meshcat TABLE_RGBA). The
+#: camera renders a texture darker than the same diffuse colour: this one gives a mean table
+#: pixel of (0.60, 0.50, 0.37), against (0.66, 0.58, 0.50) for a TABLE_RGBA table.
+TABLE_TEXTURE_RGB = (0.93, 0.86, 0.72)
 
 
 def render_engine_params() -> RenderEngineVtkParams:
@@ -79,14 +84,16 @@ def add_table(plant: MultibodyPlant) -> ModelInstanceIndex:
     AddCompliantHydroelasticProperties(resolution_hint=0.05, hydroelastic_modulus=1e7,
                                        properties=proximity)
     register_labelled_geometry(plant, body, RigidTransform(), Box(*size), "table", TABLE_RGBA, TABLE_LABEL,
-                               proximity)
+                               proximity, diffuse_map=table_texture_file(tuple(size[:2]), TABLE_TEXTURE_RGB))
     return instance
 
 
 def register_labelled_geometry(plant: MultibodyPlant, body, X_BG: RigidTransform, shape, name: str, rgba,
-                               label: int, proximity: ProximityProperties | None = None) -> None:
+                               label: int, proximity: ProximityProperties | None = None,
+                               diffuse_map: Path | None = None) -> None:
     """Registers ``shape`` on ``body`` as collision (friction 0.8 / 0.6 added) and as a visual
-    coloured ``rgba`` with render label ``label`` (names ``<name>_collision``, ``<name>_visual``)."""
+    coloured ``rgba`` with render label ``label`` (names ``<name>_collision``, ``<name>_visual``);
+    cameras see the image ``diffuse_map`` on it instead of ``rgba`` when one is given."""
     proximity = ProximityProperties(proximity) if proximity is not None else ProximityProperties()
     AddContactMaterial(friction=CoulombFriction(0.8, 0.6), properties=proximity)
     plant.RegisterCollisionGeometry(body, X_BG, shape, f"{name}_collision", proximity)
@@ -94,6 +101,8 @@ def register_labelled_geometry(plant: MultibodyPlant, body, X_BG: RigidTransform
     visual.set_illustration_properties(MakePhongIllustrationProperties(np.array(rgba)))
     perception = PerceptionProperties()
     perception.AddProperty("phong", "diffuse", Rgba(*rgba))
+    if diffuse_map is not None:
+        perception.AddProperty("phong", "diffuse_map", str(diffuse_map))
     perception.AddProperty("label", "id", RenderLabel(int(label)))
     visual.set_perception_properties(perception)
     plant.RegisterVisualGeometry(body, visual)

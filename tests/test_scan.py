@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import re
 
+import cv2
 import numpy as np
 import pytest
 
@@ -77,6 +78,17 @@ def test_table_back_projects_onto_its_plane(tiny_scan):
         pts, _ = backproject_depth(table, ds.intrinsics, ds.poses[i])
         assert len(pts) > 1000
         assert abs(np.mean(pts[:, 2])) < 0.0005, f"view {i}: table at z = {np.mean(pts[:, 2]):.4f} m"
+
+
+def test_the_table_is_textured(tiny_scan):
+    """The wooden table shows grain (an RGB-only NeRF cannot place a uniform surface): a flat
+    colour gives a median gradient of 0 inside the table, the wood about 50 at 320x180."""
+    ds = ScanDataset.load(tiny_scan)
+    for i in range(len(ds)):
+        grey = cv2.cvtColor(ds.load_image(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        inside = cv2.erode((ds.load_labels(i) == TABLE_LABEL).astype(np.uint8), np.ones((5, 5))) > 0
+        gradient = np.abs(cv2.Sobel(grey, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+        assert np.median(gradient[inside]) > 10, f"view {i}"
 
 
 def test_scan_format_round_trips_and_matches_ground_truth(tiny_scan):
