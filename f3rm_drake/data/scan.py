@@ -290,7 +290,8 @@ class ScanWriter:
         if mask is not None:
             if np.shape(mask) != (h, w):
                 raise ValueError(f"mask is {np.shape(mask)}, the frame is {(h, w)}")
-            cv2.imwrite(str(self._tmp / "masks" / name), np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8))
+            mask_png = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
+            cv2.imwrite(str(self._tmp / "masks" / name), mask_png)
             entry["mask_path"] = f"masks/{name}"
         self._frames.append(entry)
 
