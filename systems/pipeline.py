@@ -32,6 +32,8 @@ STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")
 #: Proposal rotations per voxel, not the paper's 8: only the best 256 proposals are optimised
 #: on a CPU, and with 8 sim-oracle mug-handle grasps went to the lip though the handle pose cost less.
 ROTATIONS_PER_VOXEL = 32
+#: The ``InferenceConfig`` overrides both kinds of inference share.
+POSE_SEARCH = {"max_poses": 256, "min_poses": 64, "rotations_per_voxel": ROTATIONS_PER_VOXEL}
 
 
 @dataclasses.dataclass
@@ -51,10 +53,8 @@ class PipelineConfig:
     fusion: dict = dataclasses.field(default_factory=lambda: {"color_rays_per_view": 1024})
     device: str = "cpu"
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
-    inference: dict = dataclasses.field(default_factory=lambda: {"max_poses": 256, "min_poses": 64,
-                                                                 "rotations_per_voxel": ROTATIONS_PER_VOXEL})
-    language: dict = dataclasses.field(default_factory=lambda: {"steps": 60, "max_poses": 256, "min_poses": 64,
-                                                                "rotations_per_voxel": ROTATIONS_PER_VOXEL})
+    inference: dict = dataclasses.field(default_factory=lambda: dict(POSE_SEARCH))
+    language: dict = dataclasses.field(default_factory=lambda: {**POSE_SEARCH, "steps": 60})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 

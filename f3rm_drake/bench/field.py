@@ -38,8 +38,7 @@ def _boundary_cosine(field, dataset, frames, features) -> float | None:
     u, v = features.pixel_centres()
     cos = []
     for i in frames:
-        lab = dataset.load_labels(i)[np.clip(v.astype(int), 0, dataset.intrinsics.height - 1),
-                                     np.clip(u.astype(int), 0, dataset.intrinsics.width - 1)]
+        lab = dataset.load_labels(i)[dataset.intrinsics.pixel_index(u, v)]
         pad = np.pad(lab, 1, mode="edge")
         nb = np.stack([pad[1 + di:pad.shape[0] - 1 + di, 1 + dj:pad.shape[1] - 1 + dj]
                        for di in (-1, 0, 1) for dj in (-1, 0, 1)])

@@ -66,6 +66,11 @@ class CameraIntrinsics:
         f = 0.5 * height / np.tan(0.5 * fov_y)
         return cls(width, height, f, f, width / 2.0, height / 2.0)
 
+    def pixel_index(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Integer (rows, cols) of the pixels holding image points (u, v), clipped to the image."""
+        rows = np.clip(np.floor(np.asarray(v)).astype(int), 0, self.height - 1)
+        return rows, np.clip(np.floor(np.asarray(u)).astype(int), 0, self.width - 1)
+
     def scaled(self, width: int, height: int) -> "CameraIntrinsics":
         """The same camera resampled to ``width`` x ``height`` pixels."""
         sx, sy = width / self.width, height / self.height

@@ -45,10 +45,8 @@ def _frame_rays(dataset: ScanDataset, i: int, u: np.ndarray, v: np.ndarray, targ
                                 torch.as_tensor(u, dtype=torch.float32), torch.as_tensor(v, dtype=torch.float32))
     depth_t = None
     if with_depth:
-        depth = dataset.load_depth(i)
-        rows = np.clip(np.floor(v).astype(int), 0, depth.shape[0] - 1).reshape(-1)
-        cols = np.clip(np.floor(u).astype(int), 0, depth.shape[1] - 1).reshape(-1)
-        depth_t = torch.as_tensor(depth[rows, cols]) / z_per_t
+        rows, cols = dataset.intrinsics.pixel_index(np.reshape(u, -1), np.reshape(v, -1))
+        depth_t = torch.as_tensor(dataset.load_depth(i)[rows, cols]) / z_per_t
     return RaySet(o.contiguous(), d, targets, depth_t)
 
 
@@ -64,8 +62,7 @@ def feature_rays(dataset: ScanDataset, frames: list[int], features: FeatureMaps,
     unmasked, target = the cell's feature. ``poses``: (F, 4, 4) camera-to-world of ``frames``
     (e.g. refined ones; default the scan's)."""
     u, v = (c.reshape(-1) for c in features.pixel_centres())
-    rows = np.clip(np.floor(v).astype(int), 0, dataset.intrinsics.height - 1)
-    cols = np.clip(np.floor(u).astype(int), 0, dataset.intrinsics.width - 1)
+    rows, cols = dataset.intrinsics.pixel_index(u, v)
     sets = []
     for n, i in enumerate(frames):
         keep = dataset.load_mask(i)[rows, cols]

@@ -139,11 +139,13 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
         r = field.render_pixels(X_WC, intr, u, v, ("rgb", "depth"))
         rows, cols = (v.numpy() - 0.5).astype(int), (u.numpy() - 0.5).astype(int)
         gt_rgb = torch.from_numpy(dataset.load_image(i)[rows, cols].astype(np.float32) / 255.0)
-        unmasked = dataset.load_mask(i)[rows, cols]
+        frame_mask = dataset.load_mask(i)
+        frame_depth = dataset.load_depth(i) if dataset.frames[i].depth_path is not None else None
+        unmasked = frame_mask[rows, cols]
         se = ((r["rgb"].cpu().clamp(0, 1) - gt_rgb) ** 2).mean(-1)
         se_all.append(se[torch.from_numpy(unmasked)])
-        if dataset.frames[i].depth_path is not None:
-            gt_d = dataset.load_depth(i)[rows, cols]
+        if frame_depth is not None:
+            gt_d = frame_depth[rows, cols]
             pts = _backproject(X_WC, intr, u.numpy(), v.numpy(), gt_d)
             in_box = unmasked & (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
             in_ws = unmasked & (gt_d > 0) & np.all((pts >= ws[0]) & (pts <= ws[1]), -1)
@@ -154,11 +156,10 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
             fu_t, fv_t = torch.as_tensor(fu, dtype=torch.float32), torch.as_tensor(fv, dtype=torch.float32)
             rf = field.render_pixels(X_WC, intr, fu_t, fv_t, ("feature", "accumulation"))
             c = _cosine(rf["feature"].cpu(), torch.from_numpy(np.asarray(features.features[i], dtype=np.float32)))
-            f_rows = np.clip(fv.astype(int), 0, intr.height - 1)
-            f_cols = np.clip(fu.astype(int), 0, intr.width - 1)
-            mask = dataset.load_mask(i)[f_rows, f_cols]
-            if dataset.frames[i].depth_path is not None:
-                gt_d = dataset.load_depth(i)[f_rows, f_cols]
+            f_rows, f_cols = intr.pixel_index(fu, fv)
+            mask = frame_mask[f_rows, f_cols]
+            if frame_depth is not None:
+                gt_d = frame_depth[f_rows, f_cols]
                 pts = _backproject(X_WC, intr, fu, fv, gt_d)
                 mask &= (gt_d > 0) & np.all((pts >= box[0]) & (pts <= box[1]), -1)
             else:
