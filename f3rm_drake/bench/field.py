@@ -97,6 +97,12 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     field.quantize_().eval()
     m = evaluate_field(field, dataset, held, features)
     print_table(curve, title="nerf held-out metrics during stage 1 (every 2nd pixel; train_s excludes evaluation)")
+    per_frame = []
+    for i in held:
+        mi = evaluate_field(field, dataset, [i], None, max_width=max(dataset.intrinsics.width // 2, 1))
+        depth_mm = 1000 * mi["depth_error_median_m"] if mi.get("depth_error_median_m") else None
+        per_frame.append({"frame": i, "psnr_db": mi.get("psnr"), "depth_med_mm": depth_mm})
+    print_table(per_frame, title="final nerf, per held-out frame (every 2nd pixel)")
     row = {"field": f"nerf ({steps}+{cfg.feature_steps} steps, {args.nerf_width} px)",
            "build_s": clock["train"] + feature_s, "rgb_s_per_step": clock["train"] / max(steps, 1),
            "feature_stage_s": feature_s, "psnr_db": m.get("psnr"),
