@@ -23,12 +23,13 @@ from pydrake.geometry import Meshcat, MeshcatParams, QueryObject
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
+from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 from f3rm_drake.io import atomic_write_bytes, read_json
+from f3rm_drake.scenes.shapes import gripper_pose
 from f3rm_drake.systems.controllers import (
     ARM_DOFS,
     Q_HOME,
     BIN_CENTER,
-    BIN_SIZE,
     FINGER_BODIES,
     FINGER_OPEN,
     ObjectAdder,
@@ -52,6 +53,8 @@ TASK_PARTS = {"mug_lip": "lip", "mug_handle": "handle", "caterpillar_ear": "ear"
 #: Parts that must not be touched: a lip grasp that holds the handle is the wrong part.
 TASK_EXCLUDED_PARTS = {"mug_lip": ("handle",)}
 PLACE_TASKS = ("cup_on_rack",)
+#: Heights (m) over the drop pose tried in turn when dropping an object into the bin.
+DROP_RAISES = (0.0, 0.05, 0.10)
 #: Finger command when closing: a little past closed, so the hand squeezes.
 FINGER_SQUEEZE = -0.01
 
@@ -280,10 +283,18 @@ class Trial:
         return touched
 
     # -- planning ---------------------------------------------------------------
-    def planner(self) -> ScenePlanner:
-        """A planner on the scene as it is now (objects welded where they lie)."""
+    def planner(self, held: Sequence[str] = ()) -> ScenePlanner:
+        """A planner on the scene as it is now: objects welded where they lie, the ``held`` ones
+        (carried in the hand) welded to the hand where they are in it."""
         poses = self._body_poses() if self.station is not None else self.poses
-        return ScenePlanner(self.scene.add_objects, poses, self.config.planning)
+        in_hand = {}
+        if held:
+            plant, X_HW = self.station.plant, self.current_hand_pose().inverse()
+            for name in held:
+                for b in plant.GetBodyIndices(self.station.objects[name]):
+                    key = body_key(plant, plant.get_body(b))
+                    in_hand[key] = X_HW @ poses[key]
+        return ScenePlanner(self.scene.add_objects, poses, self.config.planning, in_hand)
 
     def objects_near(self, planner: ScenePlanner, p_W: np.ndarray, radius: float) -> list[str]:
         """Objects with collision geometry within ``radius`` of ``p_W``."""
@@ -467,12 +478,7 @@ class Trial:
         ``q_hint``: a configuration at ``X_WG`` found before (seeds the IK)."""
         cfg = self.config.planning
         above = cfg.pregrasp_distance if above is None else above
-        planner = self.planner()
-        robot = [planner.plant.get_body(b) for b in planner.plant.GetBodyIndices(planner.world.panda)]
-        for name in held:  # the held object moves with the hand: ignore it while planning
-            for body in planner.object_bodies(name):
-                for r in robot:
-                    planner.checker.SetCollisionFilteredBetween(r, body, True)
+        planner = self.planner(held)  # the held objects move with the hand and keep the clearance too
         q_now = self.station.panda_positions()[:ARM_DOFS]
         with planner.allowing_contact(self.objects_near(planner, X_WG.translation(),
                                                         self.config.grasp_contact_radius)):
@@ -635,12 +641,48 @@ class Trial:
                 return None
             return q
 
-    def drop_in_bin(self, held: Sequence[str]) -> str:
-        """Carries the held objects above the bin and lets go (language protocol)."""
-        from f3rm_drake.scenes.shapes import gripper_pose  # pure numpy helper (owner A)
+    def current_hand_pose(self) -> RigidTransform:
+        """X_WH of the simulated ``panda_hand`` now."""
+        plant = self.station.plant
+        return plant.EvalBodyPoseInWorld(self.station.plant_context,
+                                         plant.GetBodyByName("panda_hand", self.station.world.panda))
 
-        X = gripper_pose([0, 0, -1], [1, 0, 0], BIN_CENTER + [0, 0, BIN_SIZE[2] + 0.15])
-        return self.carry(RigidTransform(X), held, above=0.0)
+    def current_gripper_pose(self) -> RigidTransform:
+        """X_WG of the simulated hand now (``panda_hand`` moved ``HAND_TO_GRIPPER_OFFSET`` along z)."""
+        return gripper_offset(self.current_hand_pose(), HAND_TO_GRIPPER_OFFSET)
+
+    def drop_poses(self, held: Sequence[str]) -> tuple[list[RigidTransform], np.ndarray]:
+        """Where the hand may let go of ``held`` over the bin, in order, and an arm configuration to
+        seed their IK (the current one with the first joint turned toward the bin). Each puts the
+        objects' centre of mass over the bin's centre at the height it is at now (lifted, above
+        the walls): first the hand as it is now turned about the robot's base (the first joint's
+        axis), so the arm just swings round; then pointing straight down."""
+        plant = self.station.plant
+        p_WCm = plant.CalcCenterOfMassPositionInWorld(self.station.plant_context,
+                                                      [self.station.objects[n] for n in held])
+        X_WG = self.current_gripper_pose()
+        p_GCm = X_WG.inverse() @ p_WCm  # the held objects move with the hand
+        yaw = float(np.arctan2(BIN_CENTER[1], BIN_CENTER[0]) - np.arctan2(p_WCm[1], p_WCm[0]))
+        yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+        R_turned = RotationMatrix.MakeZRotation(yaw) @ X_WG.rotation()
+        opening = R_turned.col(1) if abs(R_turned.col(1)[2]) < 0.9 else R_turned.col(0)
+        R_down = RotationMatrix(gripper_pose([0, 0, -1], opening, np.zeros(3))[:3, :3])
+        target = np.array([BIN_CENTER[0], BIN_CENTER[1], p_WCm[2]])
+        q_seed = self.station.panda_positions()[:ARM_DOFS].copy()
+        q_seed[0] += yaw
+        return [RigidTransform(R, target - R @ p_GCm) for R in (R_turned, R_down)], q_seed
+
+    def drop_in_bin(self, held: Sequence[str]) -> str:
+        """Carries the held objects over the bin and lets go (language protocol): to the first of
+        ``drop_poses``, raised by the first of ``DROP_RAISES`` (what the bin already holds may be
+        in the way), with a plan; "ok" or why not."""
+        poses, q_seed = self.drop_poses(held)
+        for X_WG in poses:
+            for raise_by in DROP_RAISES:
+                reason = self.carry(lifted(X_WG, raise_by), held, above=0.0, q_hint=q_seed)
+                if reason == "ok":
+                    return reason
+        return reason
 
     def recording_html(self) -> str | None:
         """Self-contained Meshcat HTML of the last station (None without a meshcat)."""

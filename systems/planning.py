@@ -2,9 +2,10 @@
 RRT-Connect over ``SceneGraphCollisionChecker`` and Toppra timing.
 
 The planning model is the station's world with every scene object welded at
-its current pose (so configurations are the Panda's 9 joints). "Clearance"
-is the smallest signed distance kept between the robot and the scene; it is
-the checker's robot-environment padding, so ``CheckConfigCollisionFree`` and
+its current pose, or to the hand where the hand holds it (so configurations are
+the Panda's 9 joints). "Clearance" is the smallest signed distance kept between
+the robot (and what it holds) and the scene; it is the checker's
+robot-environment padding, so ``CheckConfigCollisionFree`` and
 ``CheckEdgeCollisionFree`` mean "at least ``clearance`` away".
 """
 
@@ -31,9 +32,11 @@ from f3rm_drake.systems.controllers import (
     FINGER_OPEN,
     HAND_BODIES,
     ObjectAdder,
+    body_key,
     build_world_plant,
-    place_objects,
     exclude_hand_self_collisions,
+    free_bodies,
+    place_objects,
 )
 
 
@@ -139,18 +142,28 @@ class ScenePlanner:
     """IK, collision checking and path planning against one frozen scene."""
 
     def __init__(self, add_objects: ObjectAdder | None, object_poses: dict[str, RigidTransform]
-                 | None = None, config: PlanningConfig | None = None) -> None:
+                 | None = None, config: PlanningConfig | None = None,
+                 held_in_hand: dict[str, RigidTransform] | None = None) -> None:
+        """``held_in_hand``: the bodies in the hand (by ``body_key``) and their poses X_HB in the
+        ``panda_hand`` frame; they are welded there and checked against the scene like the robot."""
         self.config = config or PlanningConfig()
         builder = RobotDiagramBuilder(time_step=0.0)
         plant = builder.plant()
         self.world, self.objects = build_world_plant(plant, builder.scene_graph(), add_objects)
+        hand = plant.GetFrameByName("panda_hand", self.world.panda)
+        held_in_hand = held_in_hand or {}
+        self.held = sorted({name for name, instance in self.objects.items()
+                            for body in free_bodies(plant, instance) if body_key(plant, body) in held_in_hand})
+        for name in self.held:
+            for body in free_bodies(plant, self.objects[name]):
+                plant.WeldFrames(hand, body.body_frame(), held_in_hand[body_key(plant, body)])
         place_objects(plant, self.objects, object_poses, weld=None)
         plant.Finalize()
         exclude_hand_self_collisions(plant, builder.scene_graph(), self.world.panda)
         self.diagram = builder.Build()
         self.plant = plant
         self.checker = SceneGraphCollisionChecker(
-            model=self.diagram, robot_model_instances=[self.world.panda],
+            model=self.diagram, robot_model_instances=[self.world.panda, *(self.objects[n] for n in self.held)],
             edge_step_size=self.config.edge_step, env_collision_padding=self.config.clearance,
             self_collision_padding=0.0)
         self._context = self.diagram.CreateDefaultContext()
@@ -160,6 +173,11 @@ class ScenePlanner:
         self.upper = plant.GetPositionUpperLimits()[:ARM_DOFS]
         self.rng = np.random.default_rng(self.config.seed)
         self._hand = [plant.GetBodyByName(n, self.world.panda) for n in HAND_BODIES]
+        # the fingers squeeze what they hold; what is held may touch what the hand may touch
+        self._held_bodies = [b for name in self.held for b in self.object_bodies(name)]
+        for h in self._hand:
+            for b in self._held_bodies:
+                self.checker.SetCollisionFilteredBetween(h, b, True)
 
     # -- configurations ------------------------------------------------------
     @staticmethod
@@ -172,9 +190,10 @@ class ScenePlanner:
 
     @contextlib.contextmanager
     def allowing_contact(self, objects: Sequence[str]) -> Iterator[None]:
-        """Within the block the hand may touch ``objects`` and the clearance to the
-        rest of the scene is ``contact_clearance``."""
-        pairs = [(h, o) for name in objects for o in self.object_bodies(name) for h in self._hand]
+        """Within the block the hand (and what it holds) may touch ``objects`` and the
+        clearance to the rest of the scene is ``contact_clearance``."""
+        pairs = [(h, o) for name in objects if name not in self.held for o in self.object_bodies(name)
+                 for h in self._hand + self._held_bodies]
         for h, o in pairs:
             self.checker.SetCollisionFilteredBetween(h, o, True)
         self.checker.SetPaddingAllRobotEnvironmentPairs(self.config.contact_clearance)

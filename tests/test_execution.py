@@ -14,10 +14,11 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 
+from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 from f3rm_drake.scenes.shapes import gripper_pose
 from f3rm_drake.systems.controllers import Q_HOME
 from f3rm_drake.systems.execution import ExecutionConfig, TrialScene, execute_grasp
-from f3rm_drake.systems.planning import PlanningConfig, ScenePlanner, gripper_offset
+from f3rm_drake.systems.planning import PlanningConfig, ScenePlanner, gripper_offset, lifted
 
 #: Short holds keep the tests fast; the judging logic is the same.
 FAST = ExecutionConfig(hold_time=0.5, settle_time=0.1)
@@ -92,6 +93,19 @@ def test_handle_grasp_for_lip_task_is_wrong_part(mug_scene):
     assert "handle" in outcome.touched_parts
 
 
+def test_a_grasped_object_is_dropped_into_the_bin(mug_scene):
+    from f3rm_drake.evaluation.harness import object_in_bin
+    from f3rm_drake.systems.execution import Trial
+
+    trial = Trial(mug_scene, FAST)
+    outcome = trial.grasp([lip_grasp()], "mug_lip", "mug_0")
+    assert outcome.success and outcome.held_objects == ["mug_0"], outcome
+    assert not object_in_bin(trial.object_poses()["mug_0"].translation())
+    assert trial.drop_in_bin(outcome.held_objects) == "ok"
+    trial.station.advance_to(trial.station.time() + 1.0)
+    assert object_in_bin(trial.object_poses()["mug_0"].translation())
+
+
 def test_no_candidates_and_unreachable_poses_are_reported(mug_scene):
     assert execute_grasp(mug_scene, [], "mug_lip", config=FAST).reason == "no candidate"
     far = gripper_pose([0, 0, -1], [0, 1, 0], [1.6, 0.0, 0.1])  # beyond the Panda's reach
@@ -140,6 +154,25 @@ def test_planned_path_keeps_clearance():
     assert min(distances) >= config.clearance - 1e-3
     np.testing.assert_allclose(traj.value(traj.end_time()).ravel()[:7], q_goal, atol=1e-3)
     assert np.allclose(traj.EvalDerivative(traj.end_time(), 1), 0.0, atol=1e-6)
+
+
+def test_an_object_in_the_hand_keeps_the_clearance_too():
+    """A carried mug is checked against the table: lowering the hand until the mug (not the
+    hand) would go through the table is a collision only when the planner knows it is held."""
+    config = PlanningConfig(seed=1)
+    p = np.array([0.4, -0.2, 0.0])  # away from where the scene puts the mug
+    X_WG = RigidTransform(gripper_pose([0, 0, -1], [0, 1, 0], p + [0.0, 0.0, 0.095]))
+    X_WO = RigidTransform(p + [0.0, 0.0, 0.03])  # mug bottom 3 cm above the table, gripper at its lip
+    X_HO = gripper_offset(X_WG, -HAND_TO_GRIPPER_OFFSET).inverse() @ X_WO
+    alone = ScenePlanner(add_mug, None, config)
+    holding = ScenePlanner(add_mug, None, config, {"mug_0::mug_link": X_HO})
+    assert holding.held == ["mug_0"]
+    q_carry = alone.solve_ik(X_WG, Q_HOME)
+    q_low = alone.solve_ik(lifted(X_WG, -0.04), q_carry, config.ik_max_step)  # the mug 1 cm into the table
+    assert q_carry is not None and q_low is not None
+    assert alone.is_free(q_carry) and alone.is_free(q_low)
+    assert holding.is_free(q_carry)  # the fingers may touch what they hold
+    assert not holding.is_free(q_low) and not holding.is_edge_free(q_carry, q_low)
 
 
 @pytest.fixture(scope="module")

@@ -88,14 +88,20 @@ def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
             "outcome": outcome.to_json(), "stage_seconds": dict(times)}
 
 
-def _in_bin(p_W) -> bool:
-    """Whether an object origin at ``p_W`` lies inside the bin (within its walls, below their top)."""
+#: How high (m) above the bin's floor an object's origin may rest and still count as in the bin:
+#: objects dropped later land on those already in it (a mug on a cup: 10 cm).
+BIN_PILE_HEIGHT = 0.2
+
+
+def object_in_bin(p_W) -> bool:
+    """Whether an object origin at ``p_W`` (at rest) lies in the bin: within its walls, at most
+    ``BIN_PILE_HEIGHT`` above its floor."""
     import numpy as np
 
     from f3rm_drake.systems.controllers import BIN_CENTER, BIN_SIZE
 
     d = np.asarray(p_W) - BIN_CENTER
-    return bool(np.all(np.abs(d[:2]) < 0.5 * BIN_SIZE[:2]) and d[2] < BIN_SIZE[2])
+    return bool(np.all(np.abs(d[:2]) < 0.5 * BIN_SIZE[:2]) and d[2] < BIN_PILE_HEIGHT)
 
 
 def run_language_session(spec: dict, out: Path, config) -> dict:
@@ -127,7 +133,7 @@ def run_language_session(spec: dict, out: Path, config) -> dict:
             t0 = time.perf_counter()
             bin_drop = trial.drop_in_bin(outcome.held_objects)
             trial.station.advance_to(trial.station.time() + 1.0)
-            in_bin = _in_bin(trial.object_poses()[q["target"]].translation())
+            in_bin = object_in_bin(trial.object_poses()[q["target"]].translation())
             times.add("execution", time.perf_counter() - t0)
         trial.finish_station()
         success = outcome.success and in_bin
