@@ -394,6 +394,47 @@ def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():
     assert field.occupancy.occupied.float().mean() < 0.01
 
 
+def test_seen_cells_are_those_an_unmasked_pixel_sees_beyond_the_near_plane():
+    from f3rm_drake.data.scan import CameraIntrinsics
+    from f3rm_drake.fields.rendering import OccupancyGrid, seen_cells
+
+    grid = OccupancyGrid(torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]]), (40, 40, 40))  # 5 cm cells
+    intr = CameraIntrinsics(100, 100, 50.0, 50.0, 50.0, 50.0)  # 90 deg field of view along +z
+    mask = np.ones((100, 100), dtype=bool)
+    mask[:, :50] = False  # the left half (x < 0) is masked
+    seen = seen_cells(grid, np.eye(4)[None], intr, [mask], near=0.5)
+    cell = lambda x, y, z: tuple(((torch.tensor([x, y, z]) - grid.bounds[0]) / 0.05).long().tolist())  # noqa: E731
+    assert seen[cell(0.3, 0.0, 1.0)] and seen[cell(0.5, -0.4, 1.5)]
+    assert not seen[cell(-0.3, 0.0, 1.0)]  # masked
+    assert not seen[cell(0.1, 0.0, 0.3)]  # nearer than the near plane
+    assert not seen[cell(0.9, 0.0, 0.4)]  # outside the view
+    assert seen[cell(-0.025, 0.0, 1.0)]  # one cell into the masked half: dilated
+
+
+def test_nerf_leaves_unseen_cells_empty_and_keeps_its_near_plane(scan, features, tmp_path):
+    from f3rm_drake.fields.nerf import NerfConfig
+    from f3rm_drake.fields.rendering import seen_cells
+
+    masked, _ = _masked_copy(scan, tmp_path / "masked", features)
+    ds = ScanDataset.load(masked)
+    out = tmp_path / "scene"
+    # a box whose corners no camera sees
+    cfg = NerfConfig(**{**TINY_NERF, "box_margin": 1.0}, steps=20, near_plane=0.1)
+    field = train_field(masked, "density", "nerf", out=out, config=cfg, progress=False)
+    assert field.near_plane == load_field(out).near_plane == 0.1
+    train = split_frames(len(ds))[0]  # cells no training view sees stay empty (not the initial fog)
+    seen = seen_cells(field.occupancy, np.stack([ds.frames[i].X_WC for i in train]), ds.intrinsics,
+                      [ds.load_mask(i) for i in train], field.near_plane)
+    assert (~seen).any() and not (field.occupancy.occupied & ~seen).any()
+    # nothing nearer than the near plane is rendered
+    u, v = torch.tensor([80.5]), torch.tensor([45.5])
+    X_WC = ds.frames[split_frames(len(ds))[1][0]].X_WC
+    hit = field.render_pixels(X_WC, ds.intrinsics, u, v, ("accumulation",))["accumulation"]
+    field.near_plane = 10.0
+    assert float(hit) > 0.5 and float(field.render_pixels(X_WC, ds.intrinsics, u, v, ("accumulation",))[
+        "accumulation"]) == 0.0
+
+
 def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
     import f3rm_drake.fields.nerf as nerf
 

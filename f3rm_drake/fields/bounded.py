@@ -15,8 +15,8 @@ import torch
 
 from f3rm_drake.data.scan import CameraIntrinsics
 from f3rm_drake.fields.base import FeatureField
-from f3rm_drake.fields.rendering import (OccupancyGrid, accumulate, camera_rays, composite_weights, image_pixels,
-                                         sample_rays)
+from f3rm_drake.fields.rendering import (NEAR_PLANE, OccupancyGrid, accumulate, camera_rays, composite_weights,
+                                         image_pixels, sample_rays)
 
 #: Teachers whose "feature" is read from the field itself (the paper's baselines).
 BASELINE_TEACHERS = ("density", "rgb", "intermediate")
@@ -32,12 +32,14 @@ class BoundedField(FeatureField):
     kind: str = ""
 
     def __init__(self, teacher: str, feature_dim: int, bounds: torch.Tensor, render_step: float,
-                 occupancy_resolution: tuple[int, int, int], intermediate_dim: int) -> None:
+                 occupancy_resolution: tuple[int, int, int], intermediate_dim: int,
+                 near_plane: float = NEAR_PLANE) -> None:
         super().__init__()
         self.teacher = teacher
         self.feature_dim = int(feature_dim)
         self.intermediate_dim = intermediate_dim
         self.render_step = float(render_step)
+        self.near_plane = float(near_plane)  # m: rays start this far from the camera (training and rendering)
         self.render_chunk = 4096
         self.scan_path: str | None = None  # the scan it was trained on (recorded in the scene dir)
         expected = {"density": 1, "rgb": 4, "intermediate": intermediate_dim}.get(teacher)
@@ -105,7 +107,8 @@ class BoundedField(FeatureField):
         distance along the ray), ``accumulation``; with ``return_samples`` also the packed
         ``samples`` (ray_idx, t, weights, delta)."""
         n = origins.shape[0]
-        ray_idx, t, delta = sample_rays(origins, dirs, self.occupancy, self.render_step, t_min, t_max)
+        ray_idx, t, delta = sample_rays(origins, dirs, self.occupancy, self.render_step, t_min, t_max,
+                                        self.near_plane)
         pts = origins[ray_idx] + dirs[ray_idx] * t[:, None]
         x01 = self.normalize(pts)
         shared = self._density_and_color(x01) if "rgb" in outputs else None

@@ -98,7 +98,7 @@ def surface_samples(field: BoundedField, rays: RaySet, k: int, min_accumulation:
     all_t, keep = [], []
     for s in range(0, rays.origins.shape[0], chunk):
         o, d = rays.origins[s:s + chunk].to(dev), rays.dirs[s:s + chunk].to(dev)
-        ray_idx, t, delta = sample_rays(o, d, field.occupancy, field.render_step)
+        ray_idx, t, delta = sample_rays(o, d, field.occupancy, field.render_step, near=field.near_plane)
         w = composite_weights(field.density(o[ray_idx] + d[ray_idx] * t[:, None]), delta, ray_idx, o.shape[0])
         tk, acc = weight_quantile_samples(w, t, ray_idx, o.shape[0], k)
         all_t.append(tk.cpu())

@@ -24,7 +24,7 @@ from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_optimizer, surface_samples
 from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
 from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
-from f3rm_drake.fields.rendering import camera_rays, distortion_loss
+from f3rm_drake.fields.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
 from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.teachers.base import FeatureMaps
 
@@ -53,6 +53,7 @@ class NerfConfig:
     occupancy_warmup_updates: int = 256  # re-evaluated until this step, a random quarter + the occupied after
     density_scale: float = 30.0  # 1/m; sigma = density_scale * exp(raw - 1)
     box_margin: float = 0.3  # m the NeRF box extends the given bounds in x, y (to hold the table around them)
+    near_plane: float = NEAR_PLANE  # m; samples start this far from the camera (training and rendering)
     background: str = "random"  # colour behind the box while training: "random" per ray, or one "learned" colour
     pose_refinement: bool = False
     pose_lr: float = 6e-4
@@ -105,13 +106,14 @@ class NerfField(BoundedField):
 
     def __init__(self, teacher: str, feature_dim: int, bounds, density_grid: HashEncodingConfig,
                  geo_feature_dim: int, hidden_dim: int, render_step: float, occupancy_resolution: int,
-                 feature_head: HeadConfig | None, density_scale: float) -> None:
+                 feature_head: HeadConfig | None, density_scale: float, near_plane: float = NEAR_PLANE) -> None:
         res = int(occupancy_resolution)
         bounds = torch.as_tensor(bounds, dtype=torch.float32)
-        super().__init__(teacher, feature_dim, bounds, render_step, occupancy_shape(bounds, res), hidden_dim)
+        super().__init__(teacher, feature_dim, bounds, render_step, occupancy_shape(bounds, res), hidden_dim,
+                         near_plane)
         self.config_args = {"density_grid": dataclasses.asdict(density_grid), "geo_feature_dim": geo_feature_dim,
-                            "hidden_dim": hidden_dim, "render_step": render_step,
-                            "occupancy_resolution": res, "density_scale": float(density_scale)}
+                            "hidden_dim": hidden_dim, "render_step": render_step, "occupancy_resolution": res,
+                            "density_scale": float(density_scale), "near_plane": self.near_plane}
         self.grid = HashEncoding(density_grid)
         self.geo_mlp = mlp(self.grid.output_dim, hidden_dim, 1, 1 + geo_feature_dim)
         self.color_mlp = mlp(geo_feature_dim, hidden_dim, 2, 3)
@@ -119,6 +121,9 @@ class NerfField(BoundedField):
         self.feature_head = FieldHead(feature_head, feature_dim) if feature_head is not None else None
         # per-cell decayed maximum of the sampled alpha (Instant-NGP's density grid); not saved
         self.register_buffer("occupancy_alpha", torch.zeros(self.occupancy.occupied.shape), persistent=False)
+        # the cells the training views see (``rendering.seen_cells``): only they may be occupied; not saved
+        self.register_buffer("trainable", torch.ones(self.occupancy.occupied.shape, dtype=torch.bool),
+                             persistent=False)
 
     def _geo(self, x01: torch.Tensor) -> torch.Tensor:
         return self.geo_mlp(self.grid(x01))
@@ -154,16 +159,18 @@ class NerfField(BoundedField):
         return cls(c["teacher"], c["feature_dim"], c["bounds"], HashEncodingConfig(**c["density_grid"]),
                    c["geo_feature_dim"], c["hidden_dim"], c["render_step"], c["occupancy_resolution"],
                    HeadConfig.from_dict(c["feature_head"]) if c["feature_head"] is not None else None,
-                   c.get("density_scale", c["occupancy_resolution"] / min(np.ptp(np.asarray(c["bounds"]), 0))))
+                   c.get("density_scale", c["occupancy_resolution"] / min(np.ptp(np.asarray(c["bounds"]), 0))),
+                   c.get("near_plane", NEAR_PLANE))
 
     @torch.no_grad()
     def update_occupancy(self, alpha_threshold: float, decay: float = 0.95, all_cells: bool = True,
                          chunk: int = 65536, generator: torch.Generator | None = None) -> None:
         """Instant-NGP's occupancy update: alpha at a jittered point per cell, kept as a decayed maximum.
 
-        Evaluates every cell, or (``all_cells=False``) a random quarter plus the occupied ones;
-        a cell is occupied when its value exceeds ``min(alpha_threshold, mean value)``. Random
-        numbers come from the CPU ``generator`` (default: torch's), so training can restore them.
+        Evaluates every trainable cell, or (``all_cells=False``) those among a random quarter plus
+        the occupied ones; a cell is occupied when it is trainable and its value exceeds
+        ``min(alpha_threshold, mean value)``. Random numbers come from the CPU ``generator``
+        (default: torch's), so training can restore them.
         """
         occ, ema = self.occupancy, self.occupancy_alpha.view(-1)
         n = ema.numel()
@@ -172,12 +179,13 @@ class NerfField(BoundedField):
         else:
             random = torch.randint(0, n, (n // 4,), generator=generator).to(ema.device)
             cells = torch.unique(torch.cat([random, occ.occupied.view(-1).nonzero().view(-1)]))
+        cells = cells[self.trainable.view(-1)[cells]]
         pts = occ.cell_centres(cells)
         pts = pts + (torch.rand(pts.shape, generator=generator).to(pts) - 0.5) * occ.cell_size
         alpha = torch.cat([1 - torch.exp(-self.density(pts[s:s + chunk]) * self.render_step)
                            for s in range(0, len(pts), chunk)])
         ema[cells] = torch.maximum(ema[cells] * decay, alpha)
-        occ.occupied.view(-1).copy_(ema > min(alpha_threshold, float(ema.mean())))
+        occ.occupied.view(-1).copy_((ema > min(alpha_threshold, float(ema.mean()))) & self.trainable.view(-1))
 
 
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
@@ -231,7 +239,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         {"density": 1, "rgb": 4, "intermediate": cfg.hidden_dim}[teacher]
     field = NerfField(teacher, feature_dim, bounds_t, cfg.density_grid, cfg.geo_feature_dim, cfg.hidden_dim,
                       step_size, cfg.occupancy_resolution,
-                      cfg.feature_head if features is not None else None, cfg.density_scale).to(device)
+                      cfg.feature_head if features is not None else None, cfg.density_scale,
+                      cfg.near_plane).to(device)
     # RGB supervision at most max_image_width wide (intrinsics rescaled, images area-resampled)
     intr = dataset.intrinsics
     scale = min(1.0, cfg.max_image_width / intr.width)
@@ -248,6 +257,9 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     if kept.numel() == 0:
         raise ValueError(f"the masks of scan {dataset.root} leave no pixel to train the nerf on")
     poses = PoseRefinement(torch.as_tensor(np.stack([dataset.frames[i].X_WC for i in frames]))).to(device)
+    field.trainable.copy_(seen_cells(field.occupancy, np.stack([dataset.frames[i].X_WC for i in frames]), intr,
+                                     [dataset.load_mask(i) for i in frames], field.near_plane))
+    field.occupancy.occupied &= field.trainable
     params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
     opt = make_optimizer(params, cfg.lr)
     pose_opt = make_optimizer(poses.parameters(), cfg.pose_lr) if cfg.pose_refinement else None

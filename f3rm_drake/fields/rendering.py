@@ -85,6 +85,32 @@ class OccupancyGrid(torch.nn.Module):
         return self.bounds[0] + (ijk + 0.5) / res * (self.bounds[1] - self.bounds[0])
 
 
+def seen_cells(grid: OccupancyGrid, X_WCs: np.ndarray, intrinsics: CameraIntrinsics, masks: list[np.ndarray],
+               near: float, chunk: int = 262144) -> torch.Tensor:
+    """Cells some camera sees (bool, the grid's shape): the centre projects into an unmasked pixel
+    of a pose in ``X_WCs`` (F, 4, 4) more than ``near`` in front of it; dilated by one cell.
+
+    Instant-NGP's untrained-cell marking: density elsewhere is never supervised, so it is
+    left empty rather than as the initial fog that would veil a held-out view."""
+    centres = grid.cell_centres().double()
+    seen = torch.zeros(centres.shape[0], dtype=torch.bool, device=centres.device)
+    K = torch.as_tensor(intrinsics.K, dtype=torch.float64, device=centres.device)
+    for X_WC, mask in zip(X_WCs, masks):
+        X_CW = torch.as_tensor(np.linalg.inv(X_WC), dtype=torch.float64, device=centres.device)
+        mask_t = torch.as_tensor(mask, device=centres.device)
+        for s in range(0, centres.shape[0], chunk):
+            p_C = centres[s:s + chunk] @ X_CW[:3, :3].T + X_CW[:3, 3]
+            uv = (p_C @ K.T)[:, :2] / p_C[:, 2:].clamp(min=1e-9)
+            col, row = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+            inside = (p_C[:, 2] > near) & (col >= 0) & (col < intrinsics.width) & (row >= 0) & \
+                (row < intrinsics.height)
+            hit = torch.zeros_like(inside)
+            hit[inside] = mask_t[row[inside], col[inside]]
+            seen[s:s + chunk] |= hit
+    seen = seen.view(grid.occupied.shape)
+    return torch.nn.functional.max_pool3d(seen[None, None].float(), 3, 1, 1)[0, 0] > 0
+
+
 #: Samples start this far (m) from the camera (nerfstudio's nerfacto near plane). Density the
 #: training views leave unconstrained next to a held-out camera would otherwise veil its view.
 NEAR_PLANE = 0.05
