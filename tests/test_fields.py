@@ -333,6 +333,26 @@ def test_nerf_pose_refinement_trains_on_a_masked_scan(scan, features, tmp_path):
     cfg = NerfConfig(**TINY_NERF, steps=20, feature_steps=10, pose_refinement=True)
     m = train_field(masked, poisoned, "nerf", config=cfg, progress=False).metrics  # stage 2 from refined poses
     assert np.isfinite(m["psnr"]) and m["feature_cosine_mean"] > 0.5, m
+    refined = m["pose_refinement"]["refined_X_WC"]
+    assert sorted(map(int, refined)) == split_frames(len(ScanDataset.load(masked)))[0]
+
+
+def test_pose_refinement_report_measures_against_the_true_poses(scan):
+    from scipy.spatial.transform import Rotation
+
+    from f3rm_drake.fields.training import pose_refinement_report
+
+    ds = ScanDataset.load(scan)
+    written = np.stack([f.X_WC for f in ds.frames])
+    true = written.copy()  # the written poses are 2 deg and 10 mm off the true ones
+    true[:, :3, :3] = written[:, :3, :3] @ Rotation.from_rotvec([0.0, np.radians(2.0), 0.0]).as_matrix()
+    true[:, :3, 3] += [0.0, 0.006, 0.008]
+    ds.ground_truth = {"cameras": {"true_X_WC": true.tolist()}}
+    report = pose_refinement_report(ds, {i: true[i] for i in (1, 4, 7)})  # a perfect refinement
+    assert report["error_before"] == pytest.approx({"rotation_deg_mean": 2.0, "translation_mm_mean": 10.0})
+    assert report["correction"] == pytest.approx(report["error_before"])
+    assert report["error_after"] == pytest.approx({"rotation_deg_mean": 0.0, "translation_mm_mean": 0.0}, abs=1e-4)
+    assert list(report["refined_X_WC"]) == ["1", "4", "7"]
 
 
 def test_a_mask_of_the_wrong_size_fails_clearly(scan, features, tmp_path):

@@ -24,7 +24,8 @@ from f3rm_drake.fields.fusion import FusionConfig
 from f3rm_drake.fields.heads import frequency_feature_head
 from f3rm_drake.fields.nerf import NerfConfig, cpu_config, train_nerf_field
 from f3rm_drake.fields.synthetic import FeatureFunction, synthetic_features, write_synthetic_scan
-from f3rm_drake.fields.training import build_fusion_field, evaluate_field, field_bounds, split_frames
+from f3rm_drake.fields.training import (build_fusion_field, evaluate_field, field_bounds, pose_refinement_report,
+                                        split_frames)
 
 
 def _dir_mb(path: Path) -> float:
@@ -103,6 +104,10 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
         depth_mm = 1000 * mi["depth_error_median_m"] if mi.get("depth_error_median_m") else None
         per_frame.append({"frame": i, "psnr_db": mi.get("psnr"), "depth_med_mm": depth_mm})
     print_table(per_frame, title="final nerf, per held-out frame (every 2nd pixel)")
+    if field.refined_poses:
+        report = pose_refinement_report(dataset, field.refined_poses)
+        print_table([{"poses": k, **v} for k, v in report.items() if k != "refined_X_WC"],
+                    title="pose refinement, training frames (error: against the scan's true poses)")
     row = {"field": f"nerf ({steps}+{cfg.feature_steps} steps, {args.nerf_width} px)",
            "build_s": clock["train"] + feature_s, "rgb_s_per_step": clock["train"] / max(steps, 1),
            "feature_stage_s": feature_s, "psnr_db": m.get("psnr"),

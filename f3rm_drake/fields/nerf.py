@@ -124,6 +124,8 @@ class NerfField(BoundedField):
         # the cells the training views see (``rendering.seen_cells``): only they may be occupied; not saved
         self.register_buffer("trainable", torch.ones(self.occupancy.occupied.shape, dtype=torch.bool),
                              persistent=False)
+        # with pose refinement: frame index -> refined X_WC of the training frames (in metrics.json)
+        self.refined_poses: dict[int, np.ndarray] | None = None
 
     def _geo(self, x01: torch.Tensor) -> torch.Tensor:
         return self.geo_mlp(self.grid(x01))
@@ -318,22 +320,22 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             atomic_write_bytes(ckpt, buf.getvalue())
     if steps > 0:
         field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay, generator=gen)
+    if cfg.pose_refinement:
+        with torch.no_grad():
+            refined = poses(torch.arange(len(frames), device=device)).cpu().double().numpy()
+        field.refined_poses = dict(zip(frames, refined))
     if features is not None and cfg.feature_steps > 0:
-        _distill_features(field, dataset, frames, features, poses, cfg, device, progress, seed)
+        _distill_features(field, dataset, frames, features, cfg, device, progress, seed)
     if ckpt is not None and ckpt.is_file():
         ckpt.unlink()
     return field
 
 
 def _distill_features(field: NerfField, dataset: ScanDataset, frames: list[int], features: FeatureMaps,
-                      poses: PoseRefinement, cfg: NerfConfig, device: torch.device, progress: bool,
-                      seed: int) -> None:
+                      cfg: NerfConfig, device: torch.device, progress: bool, seed: int) -> None:
     """Stage 2: the teacher at patch resolution, geometry frozen, one ray per feature cell."""
-    refined = None
-    if cfg.pose_refinement:  # cast the rays from the refined poses
-        with torch.no_grad():
-            refined = poses(torch.arange(len(frames), device=device)).cpu().double().numpy()
-    rays = feature_rays(dataset, frames, features, with_depth=False, poses=refined)
+    refined = np.stack([field.refined_poses[i] for i in frames]) if cfg.pose_refinement else None
+    rays = feature_rays(dataset, frames, features, with_depth=False, poses=refined)  # from the refined poses
     for p in field.parameters():
         p.requires_grad_(False)
     pts, kept = surface_samples(field, rays, cfg.samples_per_feature_ray)

@@ -185,6 +185,30 @@ def _backproject(X_WC: np.ndarray, intr, u: np.ndarray, v: np.ndarray, depth: np
     return p @ X_WC[:3, :3].T + X_WC[:3, 3]
 
 
+def _pose_errors(X_a: np.ndarray, X_b: np.ndarray) -> dict[str, float]:
+    """Mean rotation (deg) and translation (mm) between two stacks of poses (N, 4, 4)."""
+    R = np.einsum("nji,njk->nik", X_a[:, :3, :3], X_b[:, :3, :3])
+    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+    return {"rotation_deg_mean": float(angle.mean()),
+            "translation_mm_mean": float(1000 * np.linalg.norm(X_a[:, :3, 3] - X_b[:, :3, 3], axis=1).mean())}
+
+
+def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray]) -> dict[str, Any]:
+    """The refined training poses (``refined_X_WC``, frame index -> 4x4), how far refinement moved
+    them, and, where the scan has its true poses (a simulated scan with pose noise:
+    ``cameras.true_X_WC`` in its ground truth), their mean error before and after."""
+    frames = sorted(refined)
+    written = np.stack([dataset.frames[i].X_WC for i in frames])
+    after = np.stack([refined[i] for i in frames])
+    report: dict[str, Any] = {"refined_X_WC": {str(i): refined[i].tolist() for i in frames},
+                              "correction": _pose_errors(written, after)}
+    true = ((dataset.ground_truth or {}).get("cameras") or {}).get("true_X_WC")
+    if true is not None:
+        true = np.asarray(true, dtype=float)[frames]
+        report["error_before"], report["error_after"] = _pose_errors(written, true), _pose_errors(after, true)
+    return report
+
+
 def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
                 device: str | torch.device = "cpu", out: str | Path | None = None, *,
                 config: Any = None, resume: bool = False, progress: bool = True,
@@ -222,6 +246,8 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
                                "device": str(device)}
     if config is not None and dataclasses.is_dataclass(config):
         metrics["config"] = dataclasses.asdict(config)
+    if getattr(result, "refined_poses", None):
+        metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
         metrics.update(evaluate_field(result, dataset, held, features))
     if out is not None:
