@@ -353,6 +353,13 @@ def test_pose_refinement_report_measures_against_the_true_poses(scan):
     assert report["correction"] == pytest.approx(report["error_before"])
     assert report["error_after"] == pytest.approx({"rotation_deg_mean": 0.0, "translation_mm_mean": 0.0}, abs=1e-4)
     assert list(report["refined_X_WC"]) == ["1", "4", "7"]
+    moved = np.eye(4)  # the same refinement, all cameras moved together (5 deg about z, 2 cm along x)
+    moved[:3, :3], moved[:3, 3] = Rotation.from_rotvec([0.0, 0.0, np.radians(5.0)]).as_matrix(), [0.02, 0.0, 0.0]
+    report = pose_refinement_report(ds, {i: moved @ true[i] for i in (1, 4, 7)})
+    assert report["error_after"]["rotation_deg_mean"] == pytest.approx(5.0)
+    assert report["error_after_aligned"] == pytest.approx({"rotation_deg_mean": 0.0, "translation_mm_mean": 0.0},
+                                                          abs=1e-4)
+    assert report["drift"]["rotation_deg_mean"] == pytest.approx(5.0)
 
 
 def test_a_mask_of_the_wrong_size_fails_clearly(scan, features, tmp_path):

@@ -193,10 +193,23 @@ def _pose_errors(X_a: np.ndarray, X_b: np.ndarray) -> dict[str, float]:
             "translation_mm_mean": float(1000 * np.linalg.norm(X_a[:, :3, 3] - X_b[:, :3, 3], axis=1).mean())}
 
 
+def _rigid_alignment(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid motion that best maps points ``p_src`` (N, 3) onto ``p_dst`` (least squares, Kabsch)."""
+    c_src, c_dst = p_src.mean(0), p_dst.mean(0)
+    U, _, Vt = np.linalg.svd((p_src - c_src).T @ (p_dst - c_dst))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = c_dst - T[:3, :3] @ c_src
+    return T
+
+
 def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray]) -> dict[str, Any]:
     """The refined training poses (``refined_X_WC``, frame index -> 4x4), how far refinement moved
     them, and, where the scan has its true poses (a simulated scan with pose noise:
-    ``cameras.true_X_WC`` in its ground truth), their mean error before and after."""
+    ``cameras.true_X_WC`` in its ground truth), their mean error before and after; also after the
+    rigid motion of all cameras that best aligns their centres with the true ones (refinement
+    cannot see a motion of the whole scan, ``drift``)."""
     frames = sorted(refined)
     written = np.stack([dataset.frames[i].X_WC for i in frames])
     after = np.stack([refined[i] for i in frames])
@@ -206,6 +219,9 @@ def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray])
     if true is not None:
         true = np.asarray(true, dtype=float)[frames]
         report["error_before"], report["error_after"] = _pose_errors(written, true), _pose_errors(after, true)
+        T = _rigid_alignment(after[:, :3, 3], true[:, :3, 3])
+        report["error_after_aligned"] = _pose_errors(T @ after, true)
+        report["drift"] = _pose_errors(T[None], np.eye(4)[None])
     return report
 
 
