@@ -152,11 +152,13 @@ class ScenePlanner:
         self.world, self.objects = build_world_plant(plant, builder.scene_graph(), add_objects)
         hand = plant.GetFrameByName("panda_hand", self.world.panda)
         held_in_hand = held_in_hand or {}
-        self.held = sorted({name for name, instance in self.objects.items()
-                            for body in free_bodies(plant, instance) if body_key(plant, body) in held_in_hand})
-        for name in self.held:
-            for body in free_bodies(plant, self.objects[name]):
+        self.held: list[str] = []  # the objects in the hand
+        for name, instance in self.objects.items():
+            in_hand = [b for b in free_bodies(plant, instance) if body_key(plant, b) in held_in_hand]
+            for body in in_hand:
                 plant.WeldFrames(hand, body.body_frame(), held_in_hand[body_key(plant, body)])
+            if in_hand:
+                self.held.append(name)
         place_objects(plant, self.objects, object_poses, weld=None)
         plant.Finalize()
         exclude_hand_self_collisions(plant, builder.scene_graph(), self.world.panda)

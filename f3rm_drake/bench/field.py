@@ -71,6 +71,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
             overrides[key] = value
     cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
         NerfConfig(max_image_width=args.nerf_width, **overrides)
+    eval_width = max(dataset.intrinsics.width // 2, 1)  # every 2nd pixel
     clock = {"train": 0.0, "last": time.perf_counter()}
     curve, reached = [], {}
     targets = {"psnr_db": lambda m: m["psnr_db"] >= 28.0, "depth_1cm": lambda m: m["depth_med_mm"] <= 10.0}
@@ -79,7 +80,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
         now = time.perf_counter()
         clock["train"] += now - clock["last"]
         if step % args.nerf_eval_every == 0 or step == steps:
-            m = evaluate_field(field, dataset, held, None, max_width=max(dataset.intrinsics.width // 2, 1))
+            m = evaluate_field(field, dataset, held, None, max_width=eval_width)
             row = {"step": step, "train_s": clock["train"], "psnr_db": m.get("psnr"),
                    "depth_med_mm": 1000 * m["depth_error_median_m"] if m.get("depth_error_median_m") else None}
             curve.append(row)
@@ -100,7 +101,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     print_table(curve, title="nerf held-out metrics during stage 1 (every 2nd pixel; train_s excludes evaluation)")
     per_frame = []
     for i in held:
-        mi = evaluate_field(field, dataset, [i], None, max_width=max(dataset.intrinsics.width // 2, 1))
+        mi = evaluate_field(field, dataset, [i], None, max_width=eval_width)
         depth_mm = 1000 * mi["depth_error_median_m"] if mi.get("depth_error_median_m") else None
         per_frame.append({"frame": i, "psnr_db": mi.get("psnr"), "depth_med_mm": depth_mm})
     print_table(per_frame, title="final nerf, per held-out frame (every 2nd pixel)")

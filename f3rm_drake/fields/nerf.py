@@ -253,14 +253,15 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     images = torch.from_numpy(np.stack([cv2.resize(dataset.load_image(i), (w, h), interpolation=cv2.INTER_AREA)
                                         for i in frames])).reshape(-1, 3)  # (F * h * w, 3) uint8
     # rays are drawn among the pixels wholly inside their frame's mask
+    masks = [dataset.load_mask(i) for i in frames]
     kept = torch.from_numpy(np.flatnonzero(np.stack([
-        cv2.resize(dataset.load_mask(i).astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_AREA) == 255
-        for i in frames]))).to(torch.int32)
+        cv2.resize(m.astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_AREA) == 255
+        for m in masks]))).to(torch.int32)
     if kept.numel() == 0:
         raise ValueError(f"the masks of scan {dataset.root} leave no pixel to train the nerf on")
-    poses = PoseRefinement(torch.as_tensor(np.stack([dataset.frames[i].X_WC for i in frames]))).to(device)
-    field.trainable.copy_(seen_cells(field.occupancy, np.stack([dataset.frames[i].X_WC for i in frames]), intr,
-                                     [dataset.load_mask(i) for i in frames], field.near_plane))
+    X_WCs = np.stack([dataset.frames[i].X_WC for i in frames])
+    poses = PoseRefinement(torch.as_tensor(X_WCs)).to(device)
+    field.trainable.copy_(seen_cells(field.occupancy, X_WCs, intr, masks, field.near_plane))
     field.occupancy.occupied &= field.trainable
     params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
     opt = make_optimizer(params, cfg.lr)

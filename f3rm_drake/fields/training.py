@@ -134,10 +134,10 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
     ws = workspace_of(dataset)
     se_box, se_all, depth_err, cos = [], [], [], []
     u, v = image_pixels(intr, stride)
+    rows, cols = intr.pixel_index(u.numpy(), v.numpy())
     for i in frames:
         X_WC = dataset.frames[i].X_WC
         r = field.render_pixels(X_WC, intr, u, v, ("rgb", "depth"))
-        rows, cols = (v.numpy() - 0.5).astype(int), (u.numpy() - 0.5).astype(int)
         gt_rgb = torch.from_numpy(dataset.load_image(i)[rows, cols].astype(np.float32) / 255.0)
         frame_mask = dataset.load_mask(i)
         frame_depth = dataset.load_depth(i) if dataset.frames[i].depth_path is not None else None
