@@ -25,7 +25,7 @@ FEATURE_DIM = 16
 SMALL_FUSION = FusionConfig(
     feature_head=HeadConfig(HashEncodingConfig(8, 4, 15, 16, 128), num_frequencies=4, hidden_dim=64),
     color_head=HeadConfig(HashEncodingConfig(8, 2, 15, 16, 256), num_frequencies=0, hidden_dim=32, num_layers=1),
-    steps=100, rays_per_batch=1024, samples_per_ray=2, color_rays_per_view=2048)
+    steps=400, rays_per_batch=256, samples_per_ray=2, color_rays_per_view=2048)  # 100 x 1024 missed object 102
 
 
 @pytest.fixture(scope="module")
@@ -139,6 +139,33 @@ def test_fusion_recovers_depth_colour_and_features(fusion_scene):
     assert m["depth_error_median_m"] < 0.003  # exact synthetic depth, 4 mm voxels
     assert m["psnr"] > 24.0
     assert m["feature_cosine_mean"] > 0.9
+
+
+def test_feature_cosine_by_object_catches_an_object_with_the_wrong_feature(fusion_scene, scan, features):
+    from f3rm_drake.fields.training import evaluate_field
+
+    field, _ = fusion_scene
+    ds = ScanDataset.load(scan)
+    _, held = split_frames(len(ds))
+    m = evaluate_field(field, ds, held, features)
+    by_object = m["feature_cosine_by_object"]
+    assert len(by_object) >= 3 and min(by_object.values()) > 0.8, by_object
+    assert m["feature_cosine_object_mean"] == pytest.approx(np.mean(list(by_object.values())))
+    # the teacher now says the opposite on the smallest object's cells: that object alone fails
+    rows, cols = ds.intrinsics.pixel_index(*(c.reshape(-1) for c in features.pixel_centres()))
+    cell_labels = np.stack([ds.load_labels(i)[rows, cols] for i in range(len(ds))]).reshape(features.features.shape[:3])
+    ids, counts = np.unique(cell_labels[held][np.isin(cell_labels[held], [int(k) for k in by_object])],
+                            return_counts=True)
+    small = int(ids[np.argmin(counts)])
+    flipped = np.array(features.features)
+    flipped[cell_labels == small] *= -1
+    m2 = evaluate_field(field, ds, held, FeatureMaps(flipped, features.cell_to_pixel, features.teacher,
+                                                      features.feature_dim, features.image_size))
+    assert m2["feature_cosine_by_object"][str(small)] == pytest.approx(-by_object[str(small)], abs=1e-3)
+    assert all(m2["feature_cosine_by_object"][k] == pytest.approx(v, abs=1e-3)
+               for k, v in by_object.items() if k != str(small))
+    drop_objects = m["feature_cosine_object_mean"] - m2["feature_cosine_object_mean"]
+    assert drop_objects > 2 * (m["feature_cosine_mean"] - m2["feature_cosine_mean"]) > 0
 
 
 def test_distilled_field_matches_known_feature_function_at_surface_points(fusion_scene, scan, function):

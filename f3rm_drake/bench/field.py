@@ -185,6 +185,7 @@ def main(argv: list[str]) -> int:
         m = evaluate_field(field, dataset, held, features)
         rows.append({"field": name, "build_s": build, "peak_rss_mb": mem.peak_mb, "psnr_db": m.get("psnr"),
                      "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
+                     "feat_cos_objects": m.get("feature_cosine_object_mean"),
                      "feat_cos_boundary": _boundary_cosine(field, dataset, held, features),
                      "eval_s": time.perf_counter() - t0})
         if head is None:

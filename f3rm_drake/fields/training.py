@@ -123,7 +123,10 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
     RGB and depth are rendered at every ``stride``-th pixel (``stride = W // max_width``);
     with depth, PSNR counts pixels whose true surface is inside the field's box
     (``psnr_all`` counts all) and the depth error those inside the workspace;
-    feature cosine is over teacher cells whose true surface is inside the box.
+    feature cosine is over teacher cells whose true surface is inside the box. On a scan with
+    label images, ``feature_cosine_by_object`` is that cosine per ground-truth object and
+    ``feature_cosine_object_mean`` their mean: a field that gives a small object a big
+    neighbour's feature fails it while the cell mean, dominated by the table, barely moves.
     Masked pixels (the scan's ``mask_path``) count nowhere.
     """
     if not frames:
@@ -132,7 +135,7 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
     stride = max(1, intr.width // max_width)
     box = field.bounds.cpu().numpy()
     ws = workspace_of(dataset)
-    se_box, se_all, depth_err, cos = [], [], [], []
+    se_box, se_all, depth_err, cos, cos_labels = [], [], [], [], []
     u, v = image_pixels(intr, stride)
     rows, cols = intr.pixel_index(u.numpy(), v.numpy())
     for i in frames:
@@ -165,6 +168,8 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
             else:
                 mask &= rf["accumulation"].cpu().numpy() > 0.5
             cos.append(c[torch.from_numpy(mask)])
+            if dataset.has_labels:
+                cos_labels.append(dataset.load_labels(i)[f_rows, f_cols][mask])
     psnr = lambda se: float(-10 * torch.log10(torch.cat(se).mean().clamp(min=1e-10))) if se else None  # noqa: E731
     out: dict[str, Any] = {"heldout_frames": frames, "eval_stride": stride,
                            "psnr": psnr(se_box) if se_box else psnr(se_all), "psnr_all": psnr(se_all)}
@@ -175,7 +180,19 @@ def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int],
     if cos:
         c = torch.cat(cos)
         out["feature_cosine_mean"] = float(c.mean()) if c.numel() else None
+        if cos_labels and c.numel():
+            out["feature_cosine_by_object"] = _cosine_by_object(c.numpy(), np.concatenate(cos_labels), dataset)
+            out["feature_cosine_object_mean"] = float(np.mean(list(out["feature_cosine_by_object"].values())))
     return out
+
+
+def _cosine_by_object(cos: np.ndarray, labels: np.ndarray, dataset: ScanDataset) -> dict[str, float]:
+    """Mean cosine of the cells of each ground-truth object (its parts together; not the background)."""
+    objects = {int(k): e.get("object", str(k)) if isinstance(e, dict) else str(k)
+               for k, e in (dataset.ground_truth or {}).get("labels", {}).items()}
+    ids, inverse = np.unique(labels, return_inverse=True)
+    names = np.array([objects.get(int(i), str(int(i))) for i in ids])[inverse.reshape(-1)]
+    return {name: float(cos[names == name].mean()) for name in sorted(set(names.tolist()) - {"background"})}
 
 
 def _backproject(X_WC: np.ndarray, intr, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
