@@ -90,22 +90,25 @@ def scan_scene(scene_dir: str | Path, out: str | Path, config: PipelineConfig, t
 
 
 def learn_field(scan_dir: str | Path, config: PipelineConfig, times: StageTimes):
-    """The teacher's feature cache and the field for a scan (trained once, then loaded)."""
+    """The teacher's feature cache and the field for a scan (trained once, then loaded; retrained
+    when the saved field's ``metrics.json`` records other settings)."""
     from f3rm_drake.fields import load_field, train_field
+    from f3rm_drake.fields.training import effective_config, trained_with
     from f3rm_drake.teachers import extract_features, get_spec
 
     scan_dir = Path(scan_dir)
     field_dir = scan_dir / "fields" / f"{config.teacher}_{config.field}"
-    if (field_dir / "config.json").is_file():
-        return load_field(field_dir, device=config.device)
-    if get_spec(config.teacher).kind != "field":
-        with times.timer("teacher"):
-            extract_features(scan_dir, config.teacher, progress=config.progress, device=config.device)
     field_config = None
     if config.field == "fusion":
         from f3rm_drake.fields.fusion import FusionConfig
 
         field_config = FusionConfig(**config.fusion)
+    if (field_dir / "config.json").is_file() and trained_with(
+            field_dir, effective_config(config.field, field_config, config.field_steps)):
+        return load_field(field_dir, device=config.device)
+    if get_spec(config.teacher).kind != "field":
+        with times.timer("teacher"):
+            extract_features(scan_dir, config.teacher, progress=config.progress, device=config.device)
     with times.timer("field"):
         return train_field(scan_dir, config.teacher, field=config.field, steps=config.field_steps,
                            device=config.device, out=field_dir, config=field_config,

@@ -554,6 +554,26 @@ def test_train_command_writes_a_scene(scan, tmp_path):
     assert main(["train", "--data", str(scan), "--teacher", "density", "--out", str(out)]) == 2  # exists
 
 
+def test_a_cached_field_is_loaded_and_retrained_when_its_settings_change(scan, tmp_path):
+    import dataclasses
+
+    from f3rm_drake.systems.pipeline import PipelineConfig, StageTimes, learn_field
+
+    work = tmp_path / "scan"
+    shutil.copytree(scan, work)
+    small = {"feature_head": SMALL_FUSION.feature_head, "color_head": SMALL_FUSION.color_head,
+             "color_rays_per_view": 256, "steps": 3}
+    config, times = PipelineConfig(teacher="density", fusion=small), StageTimes()
+    learn_field(work, config, times)
+    built = times["field"]
+    learn_field(work, config, times)  # the same settings: loaded
+    learn_field(work, dataclasses.replace(config, field_steps=3), times)  # the same in effect: loaded
+    assert times["field"] == built
+    learn_field(work, dataclasses.replace(config, fusion={**small, "steps": 4}), times)  # stale: retrained
+    assert times["field"] > built
+    assert json.loads((work / "fields" / "density_fusion" / "metrics.json").read_text())["config"]["steps"] == 4
+
+
 def test_fusion_recovers_depth_of_a_drake_scan(tiny_scan):
     cfg = FusionConfig(**{**SMALL_FUSION.__dict__, "steps": 2})
     field = train_field(tiny_scan, "density", "fusion", config=cfg, progress=False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -242,6 +243,28 @@ def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray])
     return report
 
 
+def effective_config(field: str, config: Any = None, steps: int | None = None) -> Any:
+    """The settings a ``train_field`` call trains with: ``config`` (default: the kind's) with ``steps`` applied."""
+    if config is None:
+        if field == "fusion":
+            config = FusionConfig()
+        else:
+            from f3rm_drake.fields.nerf import NerfConfig
+
+            config = NerfConfig()
+    return dataclasses.replace(config, steps=steps) if steps is not None else config
+
+
+def trained_with(scene_dir: str | Path, config: Any) -> bool:
+    """Whether the scene directory's ``metrics.json`` records exactly these settings (a cached
+    field trained with other settings is stale)."""
+    path = Path(scene_dir) / "metrics.json"
+    if not path.is_file():
+        return False
+    recorded = json.loads(path.read_text()).get("config")
+    return recorded == json.loads(json.dumps(dataclasses.asdict(config)))
+
+
 def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
                 device: str | torch.device = "cpu", out: str | Path | None = None, *,
                 config: Any = None, resume: bool = False, progress: bool = True,
@@ -277,8 +300,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
                                "device": str(device)}
-    if config is not None and dataclasses.is_dataclass(config):
-        metrics["config"] = dataclasses.asdict(config)
+    metrics["config"] = dataclasses.asdict(effective_config(field, config, steps))
     if getattr(result, "refined_poses", None):
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
