@@ -357,32 +357,11 @@ def test_nerf_pose_refinement_trains_on_a_masked_scan(scan, features, tmp_path):
     from f3rm_drake.fields.nerf import NerfConfig
 
     masked, poisoned = _masked_copy(scan, tmp_path / "masked", features)
-    cfg = NerfConfig(**TINY_NERF, steps=20, feature_steps=10, pose_refinement=True, coarse_to_fine_steps=10)
-    field = train_field(masked, poisoned, "nerf", config=cfg, progress=False)  # stage 2 from refined poses
-    m = field.metrics
-    assert field.level_weights is None  # every level once annealed
+    cfg = NerfConfig(**TINY_NERF, steps=20, feature_steps=10, pose_refinement=True)
+    m = train_field(masked, poisoned, "nerf", config=cfg, progress=False).metrics  # stage 2 from refined poses
     assert np.isfinite(m["psnr"]) and m["feature_cosine_mean"] > 0.5, m
     refined = m["pose_refinement"]["refined_X_WC"]
     assert sorted(map(int, refined)) == split_frames(len(ScanDataset.load(masked)))[0]
-
-
-def test_coarse_to_fine_density_sees_only_the_levels_blended_in():
-    from f3rm_drake.fields.nerf import NerfField, coarse_to_fine_weights
-
-    assert coarse_to_fine_weights(4, 0.0).tolist() == [1.0, 0.0, 0.0, 0.0]
-    assert coarse_to_fine_weights(4, 0.5)[1] == 1.0 and 0.0 < coarse_to_fine_weights(4, 0.5)[2] < 1.0
-    assert coarse_to_fine_weights(4, 1.0).tolist() == [1.0] * 4
-    torch.manual_seed(0)
-    field = NerfField("density", 1, [[0, 0, 0], [1, 1, 1]], HashEncodingConfig(4, 2, 12, 4, 32, init_scale=0.5),
-                      15, 16, 0.01, 16, None, 30.0)
-    x = torch.rand(256, 3)
-    field.level_weights = coarse_to_fine_weights(4, 0.0)
-    with torch.no_grad():
-        coarse = field.density(x)
-        field.grid.table[field.grid._offsets[1]:] += 1.0  # every level but the coarsest
-        assert torch.equal(field.density(x), coarse)
-        field.level_weights = None
-        assert not torch.allclose(field.density(x), coarse)
 
 
 def test_pose_refinement_report_measures_against_the_true_poses(scan):

@@ -57,10 +57,6 @@ class NerfConfig:
     background: str = "random"  # colour behind the box while training: "random" per ray, or one "learned" colour
     pose_refinement: bool = False
     pose_lr: float = 6e-4
-    # with pose refinement: the density grid's levels are blended in coarse to fine over these
-    # first steps (BARF), so the field cannot explain each noisy view with its own fine films
-    # while the poses move; 0 = all levels from the start
-    coarse_to_fine_steps: int = 0
     samples_per_feature_ray: int = 2
     max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)
     checkpoint_every: int = 500
@@ -130,17 +126,9 @@ class NerfField(BoundedField):
                              persistent=False)
         # with pose refinement: frame index -> refined X_WC of the training frames (in metrics.json)
         self.refined_poses: dict[int, np.ndarray] | None = None
-        # per-level weights of the density grid while it is annealed coarse to fine (training only)
-        self.level_weights: torch.Tensor | None = None
 
     def _geo(self, x01: torch.Tensor) -> torch.Tensor:
-        return self.geo_mlp(self._grid(x01))
-
-    def _grid(self, x01: torch.Tensor) -> torch.Tensor:
-        enc = self.grid(x01)
-        if self.level_weights is None:
-            return enc
-        return enc * self.level_weights.repeat_interleave(self.grid.config.features_per_level)
+        return self.geo_mlp(self.grid(x01))
 
     def _sigma(self, geo: torch.Tensor) -> torch.Tensor:
         return _trunc_exp(geo[:, 0] - 1.0) * self.config_args["density_scale"]
@@ -161,7 +149,7 @@ class NerfField(BoundedField):
         return self.feature_head(x01)
 
     def _intermediate(self, x01: torch.Tensor) -> torch.Tensor:
-        return self.geo_mlp[:-1](self._grid(x01))
+        return self.geo_mlp[:-1](self.grid(x01))
 
     def config_dict(self) -> dict[str, Any]:
         return {"teacher": self.teacher, "feature_dim": self.feature_dim, "bounds": self.bounds.tolist(),
@@ -227,14 +215,6 @@ class PoseRefinement(torch.nn.Module):
         R = X[:, :3, :3] @ so3_exp(d[:, :3])
         t = X[:, :3, 3:] + d[:, 3:, None]
         return torch.cat([torch.cat([R, t], 2), X[:, 3:]], 1)  # out of place: autograd needs R's inputs
-
-
-def coarse_to_fine_weights(num_levels: int, progress: float) -> torch.Tensor:
-    """BARF's level weights at ``progress`` in [0, 1]: level 0 on from the start, level l fades in
-    (cosine) while ``progress * (num_levels - 1)`` goes from l - 1 to l; all ones at 1."""
-    alpha = float(np.clip(progress, 0.0, 1.0)) * (num_levels - 1)
-    x = torch.clamp(alpha - torch.arange(num_levels, dtype=torch.float32) + 1, 0.0, 1.0)
-    return (1 - torch.cos(torch.pi * x)) / 2
 
 
 def _checkpoint_path(out: Path) -> Path:
@@ -307,9 +287,6 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
             field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay,
                                    all_cells=step < cfg.occupancy_warmup_updates, generator=gen)
-        if cfg.pose_refinement and cfg.coarse_to_fine_steps > 0:
-            field.level_weights = None if step >= cfg.coarse_to_fine_steps else coarse_to_fine_weights(
-                cfg.density_grid.num_levels, step / cfg.coarse_to_fine_steps).to(device)
         pixel = kept[torch.randint(0, kept.numel(), (cfg.rays_per_batch,), generator=gen)].long()
         fi, rows, cols = pixel // (w * h), pixel % (w * h) // w, pixel % w
         target = images[pixel].to(device).float() / 255.0
@@ -342,7 +319,6 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
                         "poses": poses.state_dict(), "rng": gen.get_state(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
-    field.level_weights = None
     if steps > 0:
         field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay, generator=gen)
     if cfg.pose_refinement:
