@@ -37,6 +37,12 @@ def opengl_to_opencv(X_WC_gl: np.ndarray) -> np.ndarray:
     return np.asarray(X_WC_gl, dtype=float) @ _GL_FROM_CV
 
 
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of the relative rotation R_a^T R_b, in degrees."""
+    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
 def is_rigid_transform(X: np.ndarray, tol: float = 1e-4) -> bool:
     """True when ``X`` is a finite 4x4 rigid transform (rotation + translation)."""
     X = np.asarray(X, dtype=float)

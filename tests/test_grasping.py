@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from f3rm_drake.frames import rotation_angle_deg
 from f3rm_drake.grasping import (
     Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
     make_demos_from_ground_truth, make_task, retrieve_task, save_demos,
 )
 from f3rm_drake.grasping.gripper import hand_collision_points, hand_meshes
-from f3rm_drake.grasping.poses import rotation_angle_deg
 from f3rm_drake.grasping.synthetic import (
     BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )

@@ -18,9 +18,8 @@ import numpy as np
 import torch
 
 from f3rm_drake.bench.common import PeakMemory, print_table
-from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.grasping import Demo, InferenceConfig, infer_language, infer_poses, make_task
-from f3rm_drake.grasping.poses import rotation_angle_deg
 from f3rm_drake.grasping.synthetic import (
     BlobField, DenseGridField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )

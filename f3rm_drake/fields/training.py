@@ -16,7 +16,8 @@ from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
 from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
 from f3rm_drake.fields.rendering import image_pixels
-from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.fields.scene import load_metrics
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.teachers.base import FeatureMaps
 
 FIELD_KINDS = ("fusion", "nerf")
@@ -205,9 +206,8 @@ def _backproject(X_WC: np.ndarray, intr, u: np.ndarray, v: np.ndarray, depth: np
 
 def _pose_errors(X_a: np.ndarray, X_b: np.ndarray) -> dict[str, float]:
     """Mean rotation (deg) and translation (mm) between two stacks of poses (N, 4, 4)."""
-    R = np.einsum("nji,njk->nik", X_a[:, :3, :3], X_b[:, :3, :3])
-    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
-    return {"rotation_deg_mean": float(angle.mean()),
+    angle = [rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(X_a, X_b)]
+    return {"rotation_deg_mean": float(np.mean(angle)),
             "translation_mm_mean": float(1000 * np.linalg.norm(X_a[:, :3, 3] - X_b[:, :3, 3], axis=1).mean())}
 
 
@@ -258,10 +258,7 @@ def effective_config(field: str, config: Any = None, steps: int | None = None) -
 def trained_with(scene_dir: str | Path, config: Any) -> bool:
     """Whether the scene directory's ``metrics.json`` records exactly these settings (a cached
     field trained with other settings is stale)."""
-    path = Path(scene_dir) / "metrics.json"
-    if not path.is_file():
-        return False
-    recorded = json.loads(path.read_text()).get("config")
+    recorded = (load_metrics(scene_dir) or {}).get("config")
     return recorded == json.loads(json.dumps(dataclasses.asdict(config)))
 
 

@@ -64,9 +64,3 @@ def check_pose(X, what: str = "pose") -> np.ndarray:
         raise ValueError(f"{what} is not a rigid transform (orthonormal rotation, last row "
                          f"[0, 0, 0, 1]): {X.tolist()}")
     return X
-
-
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle of the relative rotation R_a^T R_b, in degrees."""
-    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
