@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -147,12 +148,36 @@ def test_retrieval_and_language_guided_inference(handle_task, body_task):
     cfg = InferenceConfig.language(**{**FAST, "steps": 40})
     result = infer_language(field, [body_task, handle_task], "the mug handle", ENCODER, cfg)
     assert result.task == "mug_handle" and result.retrieved_task == "mug_handle"
-    assert result.retrieval["mug_handle"] > result.retrieval["mug_lip"]
+    assert result.retrieval["method"] == "text"
+    assert result.retrieval["text"]["mug_handle"] > result.retrieval["text"]["mug_lip"]
     assert result.grasps, result.reason
     dt, dr = pose_error(result.grasps[0]["X_WG"], TEST_POSE @ mug_handle_grasp())
     assert dt < 0.01 and dr < 10.0, (dt, dr)
     task, _ = retrieve_task([body_task, handle_task], ENCODER(["the mug body"])[0], 0.0075)
     assert task.name == "mug_lip"
+
+
+def test_fit_retrieval_picks_the_task_whose_demo_geometry_fits_the_named_object(handle_task, body_task):
+    # A mug without its handle (a bowl), and a query embedded nearer the handle task's demo feature than
+    # the lip task's: retrieval by text picks the handle task; only the lip demos fit this object.
+    centres, radii, feats = mug_blobs(TEST_POSE, BODY, HANDLE)
+    wall = ~np.all(feats == HANDLE, axis=1)
+    bowl = BlobField(centres[wall], radii[wall], feats[wall], bounds=WS)
+    handle, lip = (t.retrieval_feature(0.0075) / np.linalg.norm(t.retrieval_feature(0.0075))
+                   for t in (handle_task, body_task))
+    encoder = LookupTextEncoder({"the bowl": handle + 0.8 * lip}, DIM)
+    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
+    by_text = infer_language(bowl, [body_task, handle_task], "the bowl", encoder, cfg)
+    assert by_text.task == "mug_handle" and "fit" not in by_text.retrieval
+    by_fit = infer_language(bowl, [body_task, handle_task], "the bowl", encoder,
+                            dataclasses.replace(cfg, retrieval="fit"))
+    assert by_fit.task == "mug_lip" and by_fit.grasps, (by_fit.retrieval, by_fit.reason)
+    fit = by_fit.retrieval["fit"]
+    assert fit["mug_lip"] == by_fit.grasps[0]["cost"] and (fit["mug_handle"] or 0.0) > fit["mug_lip"], fit
+    X = by_fit.grasps[0]["X_WG"]  # the fingers straddle the wall (on this blob ring, at any height)
+    assert abs(np.linalg.norm(X[:2, 3] - TEST_POSE[:2, 3]) - 0.035) < 0.01, X
+    with pytest.raises(ValueError, match="retrieval"):
+        infer_language(bowl, [body_task], "the bowl", encoder, dataclasses.replace(cfg, retrieval="best"))
 
 
 @pytest.mark.parametrize("query", ["", "   ", "\n"])

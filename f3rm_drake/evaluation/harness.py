@@ -139,7 +139,8 @@ def run_language_session(spec: dict, out: Path, config) -> dict:
         success = outcome.success and in_bin
         reason = outcome.reason if not outcome.success else ("success" if in_bin else "not in bin")
         results.append({**q, "teacher": spec["teacher"], "success": success, "reason": reason,
-                        "judged_as": judge, "retrieved_task": result.task, "num_candidates": len(result.grasps),
+                        "judged_as": judge, "retrieved_task": result.task, "retrieval": result.retrieval,
+                        "num_candidates": len(result.grasps),
                         "inference_reason": result.reason, "bin_drop": bin_drop, "in_bin": in_bin,
                         "outcome": outcome.to_json()})
     return {**_base_record(spec, config), "queries": results, "stage_seconds": dict(times),

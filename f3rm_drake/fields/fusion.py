@@ -35,13 +35,11 @@ class FusionConfig:
     surface_width: float = 0.0015
     feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
-    # At 200 x 2048 a small object (a ball, a spoon) can take a big neighbour's feature (held-out
-    # object-mean cosine 0.89 on two oracle language scenes); steps=1000, rays_per_batch=256 learns
-    # them all (0.96-0.98) for fewer samples; few-shot screwdriver handle then rose from 4/10 to 7/10,
-    # but the language protocol fell from 19/50 to 11/50 (its task retrieval; docs/fields.md), so the
-    # default stays until retrieval is robust to it
-    steps: int = 200
-    rays_per_batch: int = 2048
+    # 1000 Adam steps of 256 rays: at 200 x 2048 a small object (a ball, a spoon) took a big
+    # neighbour's feature (held-out object-mean cosine 0.89 against 0.96-0.98 on two oracle language
+    # scenes) for the same ~2 s more (docs/fields.md, "Steps, not rays")
+    steps: int = 1000
+    rays_per_batch: int = 256
     samples_per_ray: int = 1  # one point at the median of the ray's rendering weights (2 gave the same quality)
     color_rays_per_view: int = 4096
     lr: float = 1e-2

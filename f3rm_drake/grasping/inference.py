@@ -59,6 +59,11 @@ class InferenceConfig:
     projected on the task's subspace (see ``grasping.voxels``); the final
     ranking always uses exact field queries. ``False`` queries the field at
     every step.
+    ``retrieval`` (language): ``"text"`` takes the task whose query-point-averaged
+    demo feature is closest to the query (paper Sec. 3.3); ``"fit"`` searches the
+    ``retrieval_candidates`` closest tasks and keeps the one whose best
+    collision-free pose has the lowest J_lang (the demo geometry that fits the
+    named object; ~``retrieval_candidates`` x the search time, docs/grasping.md).
     """
 
     voxel_size: float = DEFAULT_VOXEL_SIZE
@@ -89,6 +94,8 @@ class InferenceConfig:
     negatives: tuple = LERF_NEGATIVES
     num_sampled_negatives: int = 4
     softmax_temperature: float = 0.1
+    retrieval: str = "text"
+    retrieval_candidates: int = 4
 
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
@@ -97,6 +104,9 @@ class InferenceConfig:
         checked (fingers may touch: a handle grasp's fingers hug the mug)."""
         return cls(**{"steps": 200, "lr": 2e-3, "max_poses": 128, "min_poses": 32,
                       "collision_before_optimisation": True, "collision_include_fingers": False, **overrides})
+
+
+RETRIEVAL_METHODS = ("text", "fit")
 
 
 @dataclasses.dataclass
@@ -362,15 +372,23 @@ def _check_inputs(field: FeatureField, tasks: Sequence[Task], config: InferenceC
     lo, hi = np.asarray(config.workspace[0]), np.asarray(config.workspace[1])
     if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
         raise ValueError(f"workspace must be (min xyz, max xyz) with min < max, got {config.workspace}")
+    if config.retrieval not in RETRIEVAL_METHODS or config.retrieval_candidates < 1:
+        raise ValueError(f"retrieval must be one of {RETRIEVAL_METHODS} with retrieval_candidates >= 1, got "
+                         f"{config.retrieval!r} / {config.retrieval_candidates}")
 
 
-def _finish(pipe: _Pipeline, result: GraspResult, t, R, cost) -> GraspResult:
+def _free_grasps(pipe: _Pipeline, t, R, cost) -> list[dict]:
+    """The ranked poses' first ``num_results`` collision-free ones as {"X_WG", "cost"}."""
     idx = pipe.collision_free(t, R)
     pipe.lap("collision")
     X = torch.eye(4, dtype=torch.float64).repeat(len(idx), 1, 1)
     X[:, :3, :3], X[:, :3, 3] = R[idx].double().cpu(), t[idx].double().cpu()
-    result.grasps = [{"X_WG": X[i].numpy(), "cost": float(cost[j])} for i, j in enumerate(idx.tolist())]
-    if not result.grasps:
+    return [{"X_WG": X[i].numpy(), "cost": float(cost[j])} for i, j in enumerate(idx.tolist())]
+
+
+def _finish(pipe: _Pipeline, result: GraspResult, grasps: list[dict]) -> GraspResult:
+    result.grasps = grasps
+    if not grasps:
         result.reason = (f"all {pipe.counts.get('collision_checked', 0)} optimised poses collide with the scene "
                          f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha})")
     return _close(pipe, result)
@@ -407,7 +425,7 @@ def infer_poses(field: FeatureField, task: Task, config: InferenceConfig | None 
     t, R = pipe.optimise(t, R0, qp, cost_fn)
     t, R, cost = pipe.rank(t, R, qp, _pose_cost(Z, None))
     pipe.lap("optimisation")
-    return _finish(pipe, result, t, R, cost)
+    return _finish(pipe, result, _free_grasps(pipe, t, R, cost))
 
 
 def check_query(query) -> str:
@@ -427,11 +445,26 @@ def sample_negatives(query: str, config: InferenceConfig) -> list[str]:
 
 
 def retrieve_task(tasks: Sequence[Task], q: torch.Tensor, delta: float) -> tuple[Task, dict[str, float]]:
-    """The task whose query-point-averaged demo features have the highest cosine with ``q``."""
+    """The task whose query-point-averaged demo features have the highest cosine with ``q``, and every task's."""
     F = torch.as_tensor(np.stack([t.retrieval_feature(delta) for t in tasks]), dtype=q.dtype, device=q.device)
     sims = torch.nn.functional.cosine_similarity(F, q[None], dim=1)
     scores = {t.name: float(s) for t, s in zip(tasks, sims)}
     return tasks[int(torch.argmax(sims))], scores
+
+
+def _language_search(pipe: _Pipeline, task: Task, q: torch.Tensor, voxels: torch.Tensor, s_q: torch.Tensor):
+    """Proposals, J_lang optimisation and collision check of ``task`` over the language voxels: ranked grasps."""
+    cfg = pipe.cfg
+    Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
+    qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
+    s_min, s_range = s_q.min(), (s_q.max() - s_q.min()).clamp_min(1e-6)
+    lang_cost = _lang_cost(Z, q, pipe.build_cache(torch.cat([Z, q[None]])), s_min, s_range)
+    t, R0, _ = pipe.propose(voxels, qp, lang_cost)
+    pipe.lap("proposals")
+    t, R = pipe.optimise(t, R0, qp, lang_cost)
+    t, R, cost = pipe.rank(t, R, qp, _lang_cost(Z, q, None, s_min, s_range))
+    pipe.lap("optimisation")
+    return _free_grasps(pipe, t, R, cost)
 
 
 def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
@@ -441,6 +474,8 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
 
     ``text_encoder`` maps a list of strings to L2-normalised (n, D) embeddings
     in the field's feature space (``f3rm_drake.teachers.get_text_encoder``).
+    ``result.retrieval`` holds the method, each task's text cosine and, for
+    ``"fit"``, each searched task's best cost (None: no collision-free pose).
     """
     query = check_query(query)
     cfg = config or InferenceConfig.language()
@@ -454,10 +489,12 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
                          f"({1 + len(negatives)}, {field.feature_dim}) for teacher {field.teacher!r}")
     emb = emb / emb.norm(dim=1, keepdim=True)
     q = emb[0]
-    task, scores = retrieve_task(list(tasks), q, cfg.voxel_size)
+    _, text_scores = retrieve_task(list(tasks), q, cfg.voxel_size)
+    by_text = sorted(tasks, key=lambda t: -text_scores[t.name])  # stable: ties keep the given order
+    candidates = by_text[:cfg.retrieval_candidates] if cfg.retrieval == "fit" else by_text[:1]
     pipe.lap("retrieval")
-    result = GraspResult(mode="language", grasps=[], task=task.name, query=query, teacher=task.teacher,
-                         retrieval=scores)
+    result = GraspResult(mode="language", grasps=[], task=candidates[0].name, query=query,
+                         teacher=candidates[0].teacher, retrieval={"method": cfg.retrieval, "text": text_scores})
     voxels, feats = pipe.occupied_voxels()
     if len(voxels) == 0:
         result.reason = f"no occupied voxel (alpha >= {cfg.alpha_free}) in the workspace"
@@ -474,14 +511,13 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
         result.reason = (f"no occupied voxel is closer to {query!r} than to the negatives {negatives}; "
                          f"try another query")
         return _close(pipe, result)
-    Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
-    qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
-    s_min, s_range = s_q.min(), (s_q.max() - s_q.min()).clamp_min(1e-6)
-    V = pipe.build_cache(torch.cat([Z, q[None]]))
-    lang_cost = _lang_cost(Z, q, V, s_min, s_range)
-    t, R0, _ = pipe.propose(voxels, qp, lang_cost)
-    pipe.lap("proposals")
-    t, R = pipe.optimise(t, R0, qp, lang_cost)
-    t, R, cost = pipe.rank(t, R, qp, _lang_cost(Z, q, None, s_min, s_range))
-    pipe.lap("optimisation")
-    return _finish(pipe, result, t, R, cost)
+    shared_counts, searched = dict(pipe.counts), []
+    for task in candidates:
+        pipe.counts = dict(shared_counts)
+        searched.append((task, _language_search(pipe, task, q, voxels, s_q), pipe.counts))
+    if cfg.retrieval == "fit":
+        result.retrieval["fit"] = {t.name: (g[0]["cost"] if g else None) for t, g, _ in searched}
+    fitted = [s for s in searched if s[1]]
+    task, grasps, pipe.counts = min(fitted, key=lambda s: s[1][0]["cost"]) if fitted else searched[0]
+    result.task, result.teacher = task.name, task.teacher
+    return _finish(pipe, result, grasps)
