@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +18,12 @@ CALLS = []
 
 def fake_trial(spec: dict, out: Path, config) -> dict:
     """Deterministic stand-in for a simulated trial: succeeds on even scene seeds."""
+    import torch
+
     CALLS.append(spec["id"])
     success = spec["scene"]["seed"] % 2 == 0
     return {**harness._base_record(spec, config), "success": success,
-            "reason": "success" if success else "missed"}
+            "reason": "success" if success else "missed", "torch_threads": torch.get_num_threads()}
 
 
 def interrupting_trial(spec: dict, out: Path, config) -> dict:
@@ -77,6 +80,9 @@ def test_parallel_workers_write_every_record(tmp_path):
                             progress=False)
     assert sorted(r["id"] for r in new) == sorted(s["id"] for s in specs)
     assert all(harness.is_done(tmp_path, s) for s in specs)
+    # each worker gets its share of the cores, not all of them (oversubscribed torch threads crawl)
+    cores = len(os.sched_getaffinity(0))
+    assert {r["torch_threads"] for r in new} == {max(1, cores // 2)}
 
 
 def test_table_counts_match_records(tmp_path):

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", type=Path, help="task JSON or directory of tasks to retrieve from (--query)")
     parser.add_argument("--out", required=True, type=Path, help="grasps JSON to write")
     parser.add_argument("--html", type=Path, help="Meshcat page: scene, similarity heatmap, top 10 grasps")
+    parser.add_argument("--retrieval", choices=("text", "fit"), default="text",
+                        help="--query: take the task closest to the text (paper), or search every task and keep "
+                             "the one whose best pose fits best (slower, robust; the evaluation's choice)")
     parser.add_argument("--steps", type=int, help="Adam steps (default 50 demo / 200 language)")
     parser.add_argument("--voxel-size", type=float, default=0.0075, help="voxel size delta (m)")
     parser.add_argument("--seed", type=int, default=0)
@@ -73,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         check_query(args.query)  # before loading the text encoder
         tasks = load_tasks(args.tasks)
         encoder = get_text_encoder(field.teacher, device=args.device)
-        result = infer_language(field, tasks, args.query, encoder, InferenceConfig.language(**overrides))
+        result = infer_language(field, tasks, args.query, encoder,
+                                InferenceConfig.language(**overrides, retrieval=args.retrieval))
     result.save(args.out)
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in result.timings.items())
     if result.grasps:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import multiprocessing
+import os
 import time
 import traceback
 from pathlib import Path
@@ -178,10 +179,24 @@ def prepare_shared_scans(specs: list[dict], out: Path, config) -> None:
         ensure_scan(s, out, config, StageTimes())
 
 
+def threads_per_worker(workers: int) -> int:
+    """The CPU cores of this process divided among ``workers`` (at least 1)."""
+    return max(1, len(os.sched_getaffinity(0)) // max(1, workers))
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    # two workers of two torch threads each on two cores made language inference 9x slower
+    # (105 s against 12 s per query; docs/evaluation.md)
+    torch.set_num_threads(threads)
+
+
 def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, trial_fn: TrialFn = run_trial,
               prepare: bool = True, progress: bool = True) -> list[dict]:
-    """Runs every spec without a finished record (``workers`` spawn processes when > 1),
-    writes each record atomically as it finishes, then the tables. Returns the new records."""
+    """Runs every spec without a finished record (``workers`` spawn processes when > 1, each
+    with its share of the cores as torch threads), writes each record atomically as it
+    finishes, then the tables. Returns the new records."""
     out = Path(out)
     pending = [s for s in specs if not is_done(out, s)]
     if prepare and pending:
@@ -198,7 +213,9 @@ def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, tria
         # a fresh process per trial: a worker's memory grows from trial to trial (one reached
         # 9 GB after ~17 trials and was killed for memory), and a crash then costs one trial
         ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, max_tasks_per_child=1) as pool:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, max_tasks_per_child=1,
+                                                    initializer=_init_worker,
+                                                    initargs=(threads_per_worker(workers),)) as pool:
             futures = {pool.submit(_run_safely, trial_fn, s, out, config): s for s in pending}
             try:
                 for future in concurrent.futures.as_completed(futures):
