@@ -45,7 +45,7 @@ class PipelineConfig:
     views: int = 30
     width: int = 640
     height: int = 360
-    #: Distillation steps (None: the field's default, fusion 1000). 30 steps left the
+    #: Distillation steps (None: the field's default, fusion 200). 30 steps left the
     #: sim-oracle features nearly constant (cos to "a green glass mug" 0.38 on the mug
     #: and on the plates alike), so no voxel passed the language filter.
     field_steps: int | None = None
@@ -54,9 +54,7 @@ class PipelineConfig:
     device: str = "cpu"
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: dict(POSE_SEARCH))
-    #: Language tasks are retrieved by fit, not by text alone: with sharper demo fields text
-    #: retrieval sent bowls and cups to the mug-handle demos (docs/evaluation.md).
-    language: dict = dataclasses.field(default_factory=lambda: {**POSE_SEARCH, "steps": 60, "retrieval": "fit"})
+    language: dict = dataclasses.field(default_factory=lambda: {**POSE_SEARCH, "steps": 60})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 
