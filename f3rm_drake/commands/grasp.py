@@ -21,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="grasps JSON to write")
     parser.add_argument("--html", type=Path, help="Meshcat page: scene, similarity heatmap, top 10 grasps")
     parser.add_argument("--retrieval", choices=("text", "fit"), default="text",
-                        help="--query: take the task closest to the text (paper), or search every task and keep "
-                             "the one whose best pose fits best (slower, robust; the evaluation's choice)")
+                        help="--query: take the task closest to the text (paper), or search the 4 closest tasks "
+                             "and keep the one whose best pose fits best (~4x slower; docs/grasping.md)")
     parser.add_argument("--steps", type=int, help="Adam steps (default 50 demo / 200 language)")
     parser.add_argument("--voxel-size", type=float, default=0.0075, help="voxel size delta (m)")
     parser.add_argument("--seed", type=int, default=0)
