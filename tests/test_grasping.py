@@ -180,6 +180,29 @@ def test_fit_retrieval_picks_the_task_whose_demo_geometry_fits_the_named_object(
         infer_language(bowl, [body_task], "the bowl", encoder, dataclasses.replace(cfg, retrieval="best"))
 
 
+def test_language_focus_proposes_on_the_named_object_not_on_what_the_demos_fit(handle_task):
+    # A bowl (a handle-less ring) and a mug 19 cm away; the query "the bowl" is also similar to the mug's
+    # handle, so both pass the paper's filter and the handle demos, which fit the mug exactly, win there.
+    # Proposing only near the best query similarity keeps the search on the bowl.
+    BOWL = random_unit_features(1, DIM, seed=7)[0]
+    centres, radii, feats = mug_blobs(X_z(0.0, [0.28, -0.13, 0.0]), BOWL, BOWL)
+    wall = np.linalg.norm(centres[:, :2] - [0.28, -0.13], axis=1) < 0.04  # the ring without its handle
+    field = mug_field(TEST_POSE, extra=(centres[wall], radii[wall], feats[wall]))
+    encoder = LookupTextEncoder({"the bowl": BOWL + 0.6 * HANDLE}, DIM)
+    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
+
+    def distance_to_bowl(result):
+        assert result.grasps, result.reason
+        return float(np.linalg.norm(result.grasps[0]["X_WG"][:2, 3] - [0.28, -0.13]))
+
+    paper = infer_language(field, [handle_task], "the bowl", encoder, cfg)
+    focused = infer_language(field, [handle_task], "the bowl", encoder, dataclasses.replace(cfg, language_focus=0.1))
+    assert distance_to_bowl(paper) > 0.1  # on the mug
+    assert distance_to_bowl(focused) < 0.06 and focused.counts["focus_voxels"] < focused.counts["language_voxels"]
+    with pytest.raises(ValueError, match="language_focus"):
+        infer_language(field, [handle_task], "the bowl", encoder, dataclasses.replace(cfg, language_focus=2.0))
+
+
 @pytest.mark.parametrize("query", ["", "   ", "\n"])
 def test_empty_query_is_refused(handle_task, query):
     with pytest.raises(ValueError, match="empty"):

@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retrieval", choices=("text", "fit"), default="text",
                         help="--query: take the task closest to the text (paper), or search the 4 closest tasks "
                              "and keep the one whose best pose fits best (~4x slower; docs/grasping.md)")
+    parser.add_argument("--focus", type=float, metavar="F",
+                        help="--query: propose only from the language voxels within F of their query-cosine "
+                             "range below the best (e.g. 0.1; default: all of them, as the paper)")
     parser.add_argument("--steps", type=int, help="Adam steps (default 50 demo / 200 language)")
     parser.add_argument("--voxel-size", type=float, default=0.0075, help="voxel size delta (m)")
     parser.add_argument("--seed", type=int, default=0)
@@ -77,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         tasks = load_tasks(args.tasks)
         encoder = get_text_encoder(field.teacher, device=args.device)
         result = infer_language(field, tasks, args.query, encoder,
-                                InferenceConfig.language(**overrides, retrieval=args.retrieval))
+                                InferenceConfig.language(**overrides, retrieval=args.retrieval,
+                                                         language_focus=args.focus))
     result.save(args.out)
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in result.timings.items())
     if result.grasps:

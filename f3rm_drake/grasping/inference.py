@@ -5,7 +5,8 @@ Pipeline, vectorised and chunked so memory stays bounded:
 1. voxel filter: a dense grid over the workspace (``voxel_size``); free space
    (alpha < ``alpha_free``) removed; then the voxels most similar to the task
    (``similarity_keep_fraction``) or, for language, those closer to the query
-   than to every negative (pairwise softmax probability >= 0.5) are kept;
+   than to every negative (pairwise softmax probability >= 0.5) are kept (with
+   ``language_focus``, proposals start only from the most query-similar of them);
 2. proposals: ``rotations_per_voxel`` uniformly random rotations per voxel,
    scored once; the best ``max_poses`` go on;
 3. optimisation: Adam on (translation, axis-angle increment of the rotation)
@@ -64,6 +65,11 @@ class InferenceConfig:
     ``retrieval_candidates`` closest tasks and keeps the one whose best
     collision-free pose has the lowest J_lang (the demo geometry that fits the
     named object; ~``retrieval_candidates`` x the search time, docs/grasping.md).
+    ``language_focus`` (language; None: the paper): of the voxels that pass the
+    language filter, propose only from those whose cosine to the query lies within
+    this fraction of their cosine range below the best one (the named object rather
+    than everything the sampled negatives fail to reject); C_q stays normalised over
+    all the language voxels.
     """
 
     voxel_size: float = DEFAULT_VOXEL_SIZE
@@ -96,6 +102,7 @@ class InferenceConfig:
     softmax_temperature: float = 0.1
     retrieval: str = "text"
     retrieval_candidates: int = 4
+    language_focus: float | None = None
 
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
@@ -375,6 +382,8 @@ def _check_inputs(field: FeatureField, tasks: Sequence[Task], config: InferenceC
     if config.retrieval not in RETRIEVAL_METHODS or config.retrieval_candidates < 1:
         raise ValueError(f"retrieval must be one of {RETRIEVAL_METHODS} with retrieval_candidates >= 1, got "
                          f"{config.retrieval!r} / {config.retrieval_candidates}")
+    if config.language_focus is not None and not 0 <= config.language_focus <= 1:
+        raise ValueError(f"language_focus must be None or in [0, 1], got {config.language_focus}")
 
 
 def _free_grasps(pipe: _Pipeline, t, R, cost) -> list[dict]:
@@ -453,7 +462,8 @@ def retrieve_task(tasks: Sequence[Task], q: torch.Tensor, delta: float) -> tuple
 
 
 def _language_search(pipe: _Pipeline, task: Task, q: torch.Tensor, voxels: torch.Tensor, s_q: torch.Tensor):
-    """Proposals, J_lang optimisation and collision check of ``task`` over the language voxels: ranked grasps."""
+    """Proposals from ``voxels``, J_lang optimisation (C_q normalised over the range of ``s_q``) and collision
+    check of ``task``: ranked grasps."""
     cfg = pipe.cfg
     Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=pipe.device, dtype=pipe.dtype)
     qp = torch.as_tensor(task.query_points, device=pipe.device, dtype=pipe.dtype)
@@ -511,10 +521,15 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
         result.reason = (f"no occupied voxel is closer to {query!r} than to the negatives {negatives}; "
                          f"try another query")
         return _close(pipe, result)
+    starts = voxels
+    if cfg.language_focus is not None:
+        best = s_q.max()
+        starts = voxels[s_q >= best - cfg.language_focus * (best - s_q.min())]
+        pipe.counts["focus_voxels"] = len(starts)
     shared_counts, searched = dict(pipe.counts), []
     for task in candidates:
         pipe.counts = dict(shared_counts)
-        searched.append((task, _language_search(pipe, task, q, voxels, s_q), pipe.counts))
+        searched.append((task, _language_search(pipe, task, q, starts, s_q), pipe.counts))
     if cfg.retrieval == "fit":
         result.retrieval["fit"] = {t.name: (g[0]["cost"] if g else None) for t, g, _ in searched}
     fitted = [s for s in searched if s[1]]
