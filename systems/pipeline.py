@@ -34,6 +34,9 @@ STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")
 ROTATIONS_PER_VOXEL = 32
 #: The ``InferenceConfig`` overrides both kinds of inference share.
 POSE_SEARCH = {"max_poses": 256, "min_poses": 64, "rotations_per_voxel": ROTATIONS_PER_VOXEL}
+#: Language proposals only near the best query similarity, not the paper's every language voxel:
+#: 21/50 against 18-19/50 on the oracle language protocol, fewer wrong-object grasps (docs/evaluation.md).
+LANGUAGE_FOCUS = 0.1
 
 
 @dataclasses.dataclass
@@ -54,7 +57,8 @@ class PipelineConfig:
     device: str = "cpu"
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: dict(POSE_SEARCH))
-    language: dict = dataclasses.field(default_factory=lambda: {**POSE_SEARCH, "steps": 60})
+    language: dict = dataclasses.field(
+        default_factory=lambda: {**POSE_SEARCH, "steps": 60, "language_focus": LANGUAGE_FOCUS})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 
