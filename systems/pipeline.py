@@ -37,6 +37,8 @@ POSE_SEARCH = {"max_poses": 256, "min_poses": 64, "rotations_per_voxel": ROTATIO
 #: Language proposals only near the best query similarity, not the paper's every language voxel:
 #: 21/50 against 18-19/50 on the oracle language protocol, fewer wrong-object grasps (docs/evaluation.md).
 LANGUAGE_FOCUS = 0.1
+#: "A next to B" searched as the A nearest to B (not in the paper): 22/50, wrong-object grasps 3 against 7.
+LANGUAGE_RELATIONS = True
 
 
 @dataclasses.dataclass
@@ -58,7 +60,8 @@ class PipelineConfig:
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: dict(POSE_SEARCH))
     language: dict = dataclasses.field(
-        default_factory=lambda: {**POSE_SEARCH, "steps": 60, "language_focus": LANGUAGE_FOCUS})
+        default_factory=lambda: {**POSE_SEARCH, "steps": 60, "language_focus": LANGUAGE_FOCUS,
+                                 "relations": LANGUAGE_RELATIONS})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 

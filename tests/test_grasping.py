@@ -19,6 +19,7 @@ from f3rm_drake.grasping.gripper import hand_collision_points, hand_meshes
 from f3rm_drake.grasping.synthetic import (
     BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )
+from f3rm_drake.grasping.inference import split_relation
 
 WS = ((0.2, -0.2, 0.005), (0.6, 0.2, 0.2))
 DIM = 32
@@ -201,6 +202,33 @@ def test_language_focus_proposes_on_the_named_object_not_on_what_the_demos_fit(h
     assert distance_to_bowl(focused) < 0.06 and focused.counts["focus_voxels"] < focused.counts["language_voxels"]
     with pytest.raises(ValueError, match="language_focus"):
         infer_language(field, [handle_task], "the bowl", encoder, dataclasses.replace(cfg, language_focus=2.0))
+
+
+@pytest.mark.parametrize("query, parts", [("the mug next to the bowl", ("the mug", "the bowl")),
+                                          ("the tape beside the red spoon", ("the tape", "the red spoon")),
+                                          ("the red mug", None), ("next to the bowl", None), ("the mug near", None)])
+def test_split_relation(query, parts):
+    assert split_relation(query) == parts
+
+
+@pytest.mark.parametrize("bowl_near", [0, 1])
+def test_relational_query_grasps_the_mug_next_to_the_bowl(body_task, bowl_near):
+    # Two identical mugs 26 cm apart and a bowl 11 cm from one of them: "the mug next to the bowl" must
+    # grasp that one, whichever it is (the mugs' features are the same, only the bowl tells them apart).
+    BOWL = random_unit_features(1, DIM, seed=7)[0]
+    mugs = [np.array([0.30, -0.08]), np.array([0.50, 0.08])]
+    bowl_xy = mugs[bowl_near] + [0.0, 0.11 if bowl_near == 0 else -0.11]
+    centres, radii, feats = mug_blobs(X_z(0.0, [*bowl_xy, 0.0]), BOWL, BOWL)
+    ring = np.linalg.norm(centres[:, :2] - bowl_xy, axis=1) < 0.04
+    field = mug_field(*[X_z(np.pi, [*m, 0.0]) for m in mugs], extra=(centres[ring], radii[ring], feats[ring]))
+    encoder = LookupTextEncoder({"the mug": BODY, "the bowl": BOWL}, DIM)
+    cfg = InferenceConfig.language(**{**FAST, "steps": 40}, relations=True)
+    result = infer_language(field, [body_task], "the mug next to the bowl", encoder, cfg)
+    assert result.retrieval["relation"] == {"target": "the mug", "anchor": "the bowl", "anchor_found": True}
+    assert result.grasps, result.reason
+    d = [float(np.linalg.norm(result.grasps[0]["X_WG"][:2, 3] - m)) for m in mugs]
+    assert d[bowl_near] < 0.06 and d[1 - bowl_near] > 0.15, d
+    assert 0 < result.counts["relation_voxels"] < result.counts["language_voxels"]
 
 
 @pytest.mark.parametrize("query", ["", "   ", "\n"])

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--focus", type=float, metavar="F",
                         help="--query: propose only from the language voxels within F of their query-cosine "
                              "range below the best (e.g. 0.1; default: all of them, as the paper)")
+    parser.add_argument("--relations", action="store_true",
+                        help="--query: read 'A next to / beside / near B' as A located by B (not the paper's)")
     parser.add_argument("--steps", type=int, help="Adam steps (default 50 demo / 200 language)")
     parser.add_argument("--voxel-size", type=float, default=0.0075, help="voxel size delta (m)")
     parser.add_argument("--seed", type=int, default=0)
@@ -81,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         encoder = get_text_encoder(field.teacher, device=args.device)
         result = infer_language(field, tasks, args.query, encoder,
                                 InferenceConfig.language(**overrides, retrieval=args.retrieval,
-                                                         language_focus=args.focus))
+                                                         language_focus=args.focus, relations=args.relations))
     result.save(args.out)
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in result.timings.items())
     if result.grasps:

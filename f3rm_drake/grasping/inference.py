@@ -6,7 +6,8 @@ Pipeline, vectorised and chunked so memory stays bounded:
    (alpha < ``alpha_free``) removed; then the voxels most similar to the task
    (``similarity_keep_fraction``) or, for language, those closer to the query
    than to every negative (pairwise softmax probability >= 0.5) are kept (with
-   ``language_focus``, proposals start only from the most query-similar of them);
+   ``language_focus``, proposals start only from the most query-similar of them;
+   with ``relations``, "A next to B" starts only on the A nearest to B);
 2. proposals: ``rotations_per_voxel`` uniformly random rotations per voxel,
    scored once; the best ``max_poses`` go on;
 3. optimisation: Adam on (translation, axis-angle increment of the rotation)
@@ -70,6 +71,12 @@ class InferenceConfig:
     this fraction of their cosine range below the best one (the named object rather
     than everything the sampled negatives fail to reject); C_q stays normalised over
     all the language voxels.
+    ``relations`` (language; False: the paper): a query "A next to / beside / near B"
+    is searched as A (retrieval, filter, C_q), with B as one more negative; B's voxels
+    (closer to B than to A and every negative, in the upper half of their cosine to B)
+    locate it, and proposals start only on the connected piece of A's voxels that comes
+    nearest to B, within ``relation_radius`` of that nearest voxel. Without B's voxels
+    the query is searched as A alone.
     """
 
     voxel_size: float = DEFAULT_VOXEL_SIZE
@@ -103,6 +110,8 @@ class InferenceConfig:
     retrieval: str = "text"
     retrieval_candidates: int = 4
     language_focus: float | None = None
+    relations: bool = False
+    relation_radius: float = 0.15
 
     @classmethod
     def language(cls, **overrides) -> "InferenceConfig":
@@ -114,6 +123,8 @@ class InferenceConfig:
 
 
 RETRIEVAL_METHODS = ("text", "fit")
+#: Words that make a query relational with ``InferenceConfig.relations``: "<target> <word> <anchor>".
+RELATION_WORDS = ("next to", "beside", "near")
 
 
 @dataclasses.dataclass
@@ -232,6 +243,17 @@ class _Pipeline:
                                   self.cache_ids, self.cache_fa, V)
         self.counts["cache_voxels"], self.counts["cache_dim"] = len(self.cache_ids), V.shape[1]
         return V
+
+    def connected(self, voxels: torch.Tensor, seed: int) -> torch.Tensor:
+        """(N,) mask of the ``voxels`` (grid centres) 26-connected to ``voxels[seed]`` through one another."""
+        from scipy import ndimage
+
+        ijk = torch.round((voxels - self.grid_origin.to(voxels)) / self.cfg.voxel_size).long().cpu().numpy()
+        grid = np.zeros(self.grid_shape, dtype=bool)
+        grid[tuple(ijk.T)] = True
+        labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+        piece = labels[tuple(ijk.T)]
+        return torch.as_tensor(piece == piece[seed], device=voxels.device)
 
     def sample(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(f_alpha, residual energy) at ``x``: from the cache when built, else exact with residual 0."""
@@ -384,6 +406,8 @@ def _check_inputs(field: FeatureField, tasks: Sequence[Task], config: InferenceC
                          f"{config.retrieval!r} / {config.retrieval_candidates}")
     if config.language_focus is not None and not 0 <= config.language_focus <= 1:
         raise ValueError(f"language_focus must be None or in [0, 1], got {config.language_focus}")
+    if config.relation_radius <= 0:
+        raise ValueError(f"relation_radius must be > 0 m, got {config.relation_radius}")
 
 
 def _free_grasps(pipe: _Pipeline, t, R, cost) -> list[dict]:
@@ -444,6 +468,26 @@ def check_query(query) -> str:
     return query.strip()
 
 
+def split_relation(query: str) -> tuple[str, str] | None:
+    """("the mug", "the bowl") for "the mug next to the bowl" (first of ``RELATION_WORDS``), else None."""
+    for word in RELATION_WORDS:
+        target, sep, anchor = query.partition(f" {word} ")
+        if sep and target.strip() and anchor.strip():
+            return target.strip(), anchor.strip()
+    return None
+
+
+def _closer_than_all(sims: torch.Tensor, positive: int, negatives: list[int], temperature: float) -> torch.Tensor:
+    """Voxels whose pairwise softmax probability of column ``positive`` is >= 0.5 against every ``negatives``."""
+    return torch.sigmoid((sims[:, positive:positive + 1] - sims[:, negatives]) / temperature).min(dim=1).values >= 0.5
+
+
+def _min_distance(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
+    """(len(a),) distance from each row of ``a`` to its nearest row of ``b``, in chunks of ``a``."""
+    per = max(1, chunk // max(1, len(b)))
+    return torch.cat([torch.cdist(a[i:i + per], b).min(dim=1).values for i in range(0, len(a), per)])
+
+
 def sample_negatives(query: str, config: InferenceConfig) -> list[str]:
     """LERF's negatives plus sampled object names that share no word with ``query``."""
     words = set(query.lower().split())
@@ -485,18 +529,21 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
     ``text_encoder`` maps a list of strings to L2-normalised (n, D) embeddings
     in the field's feature space (``f3rm_drake.teachers.get_text_encoder``).
     ``result.retrieval`` holds the method, each task's text cosine and, for
-    ``"fit"``, each searched task's best cost (None: no collision-free pose).
+    ``"fit"``, each searched task's best cost (None: no collision-free pose);
+    with ``relations``, ``"relation"`` holds the query's target and anchor.
     """
     query = check_query(query)
     cfg = config or InferenceConfig.language()
     _check_inputs(field, list(tasks), cfg)
     pipe = _Pipeline(field, cfg)
     negatives = sample_negatives(query, cfg)
+    relation = split_relation(query) if cfg.relations else None
+    texts = [relation[0] if relation else query] + negatives + ([relation[1]] if relation else [])
     with torch.no_grad():
-        emb = text_encoder([query] + negatives).to(pipe.device, pipe.dtype)
-    if emb.shape != (1 + len(negatives), field.feature_dim):
+        emb = text_encoder(texts).to(pipe.device, pipe.dtype)
+    if emb.shape != (len(texts), field.feature_dim):
         raise ValueError(f"the text encoder returned shape {tuple(emb.shape)}, expected "
-                         f"({1 + len(negatives)}, {field.feature_dim}) for teacher {field.teacher!r}")
+                         f"({len(texts)}, {field.feature_dim}) for teacher {field.teacher!r}")
     emb = emb / emb.norm(dim=1, keepdim=True)
     q = emb[0]
     _, text_scores = retrieve_task(list(tasks), q, cfg.voxel_size)
@@ -505,26 +552,40 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
     pipe.lap("retrieval")
     result = GraspResult(mode="language", grasps=[], task=candidates[0].name, query=query,
                          teacher=candidates[0].teacher, retrieval={"method": cfg.retrieval, "text": text_scores})
+    if relation:
+        result.retrieval["relation"] = {"target": relation[0], "anchor": relation[1]}
     voxels, feats = pipe.occupied_voxels()
     if len(voxels) == 0:
         result.reason = f"no occupied voxel (alpha >= {cfg.alpha_free}) in the workspace"
         return _close(pipe, result)
-    sims = torch.nn.functional.normalize(feats, dim=1) @ emb.T  # (N, 1 + n_neg)
+    sims = torch.nn.functional.normalize(feats, dim=1) @ emb.T  # (N, len(texts)): q, negatives[, anchor]
     result.voxels, result.voxel_similarity = voxels.cpu().numpy(), sims[:, 0].float().cpu().numpy()
     # Pairwise softmax of (q, q-) per negative: keep voxels whose probability of q is >= 0.5 for all.
-    p_pos = torch.sigmoid((sims[:, :1] - sims[:, 1:]) / cfg.softmax_temperature).min(dim=1).values
-    mask = p_pos >= 0.5
+    others = list(range(1, len(texts)))
+    mask = _closer_than_all(sims, 0, others, cfg.softmax_temperature)
+    if relation:  # B: voxels closer to B than to A and every negative, the upper half of their cosine to B
+        in_b = _closer_than_all(sims, others[-1], others[:-1] + [0], cfg.softmax_temperature)
+        anchors, s_b = voxels[in_b], sims[in_b, others[-1]]
+        anchors = anchors[s_b >= 0.5 * (s_b.max() + s_b.min())] if len(anchors) else anchors
     voxels, s_q = voxels[mask], sims[mask, 0]
     pipe.counts["language_voxels"] = len(voxels)
     pipe.lap("voxel_filter")
     if len(voxels) == 0:
-        result.reason = (f"no occupied voxel is closer to {query!r} than to the negatives {negatives}; "
+        result.reason = (f"no occupied voxel is closer to {texts[0]!r} than to the negatives {texts[1:]}; "
                          f"try another query")
         return _close(pipe, result)
-    starts = voxels
+    starts, s_start = voxels, s_q
+    if relation:
+        pipe.counts["anchor_voxels"] = len(anchors)
+        result.retrieval["relation"]["anchor_found"] = bool(len(anchors))
+    if relation and len(anchors):
+        seed = int(torch.argmin(_min_distance(voxels, anchors, cfg.chunk_points)))
+        near = pipe.connected(voxels, seed) & ((voxels - voxels[seed]).norm(dim=1) <= cfg.relation_radius)
+        starts, s_start = voxels[near], s_q[near]
+        pipe.counts["relation_voxels"] = len(starts)
     if cfg.language_focus is not None:
-        best = s_q.max()
-        starts = voxels[s_q >= best - cfg.language_focus * (best - s_q.min())]
+        best = s_start.max()
+        starts = starts[s_start >= best - cfg.language_focus * (best - s_q.min())]
         pipe.counts["focus_voxels"] = len(starts)
     shared_counts, searched = dict(pipe.counts), []
     for task in candidates:
