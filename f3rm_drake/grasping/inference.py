@@ -76,7 +76,7 @@ class InferenceConfig:
     (closer to B than to A and every negative, in the upper half of their cosine to B)
     locate it, and proposals start only on the connected piece of A's voxels that comes
     nearest to B, within ``relation_radius`` of that nearest voxel. Without B's voxels
-    the query is searched as A alone.
+    A's proposals are not restricted (B stays a negative).
     """
 
     voxel_size: float = DEFAULT_VOXEL_SIZE
