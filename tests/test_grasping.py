@@ -181,14 +181,21 @@ def test_fit_retrieval_picks_the_task_whose_demo_geometry_fits_the_named_object(
         infer_language(bowl, [body_task], "the bowl", encoder, dataclasses.replace(cfg, retrieval="best"))
 
 
+BOWL = random_unit_features(1, DIM, seed=7)[0]
+
+
+def bowl_blobs(xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres, radii, features) of a bowl at ``xy``: :func:`mug_blobs`' ring without its handle, all BOWL."""
+    centres, radii, feats = mug_blobs(X_z(0.0, [*xy, 0.0]), BOWL, BOWL)
+    ring = np.linalg.norm(centres[:, :2] - xy, axis=1) < 0.04
+    return centres[ring], radii[ring], feats[ring]
+
+
 def test_language_focus_proposes_on_the_named_object_not_on_what_the_demos_fit(handle_task):
     # A bowl (a handle-less ring) and a mug 19 cm away; the query "the bowl" is also similar to the mug's
     # handle, so both pass the paper's filter and the handle demos, which fit the mug exactly, win there.
     # Proposing only near the best query similarity keeps the search on the bowl.
-    BOWL = random_unit_features(1, DIM, seed=7)[0]
-    centres, radii, feats = mug_blobs(X_z(0.0, [0.28, -0.13, 0.0]), BOWL, BOWL)
-    wall = np.linalg.norm(centres[:, :2] - [0.28, -0.13], axis=1) < 0.04  # the ring without its handle
-    field = mug_field(TEST_POSE, extra=(centres[wall], radii[wall], feats[wall]))
+    field = mug_field(TEST_POSE, extra=bowl_blobs(np.array([0.28, -0.13])))
     encoder = LookupTextEncoder({"the bowl": BOWL + 0.6 * HANDLE}, DIM)
     cfg = InferenceConfig.language(**{**FAST, "steps": 40})
 
@@ -215,12 +222,9 @@ def test_split_relation(query, parts):
 def test_relational_query_grasps_the_mug_next_to_the_bowl(body_task, bowl_near):
     # Two identical mugs 26 cm apart and a bowl 11 cm from one of them: "the mug next to the bowl" must
     # grasp that one, whichever it is (the mugs' features are the same, only the bowl tells them apart).
-    BOWL = random_unit_features(1, DIM, seed=7)[0]
     mugs = [np.array([0.30, -0.08]), np.array([0.50, 0.08])]
     bowl_xy = mugs[bowl_near] + [0.0, 0.11 if bowl_near == 0 else -0.11]
-    centres, radii, feats = mug_blobs(X_z(0.0, [*bowl_xy, 0.0]), BOWL, BOWL)
-    ring = np.linalg.norm(centres[:, :2] - bowl_xy, axis=1) < 0.04
-    field = mug_field(*[X_z(np.pi, [*m, 0.0]) for m in mugs], extra=(centres[ring], radii[ring], feats[ring]))
+    field = mug_field(*[X_z(np.pi, [*m, 0.0]) for m in mugs], extra=bowl_blobs(bowl_xy))
     encoder = LookupTextEncoder({"the mug": BODY, "the bowl": BOWL}, DIM)
     cfg = InferenceConfig.language(**{**FAST, "steps": 40}, relations=True)
     result = infer_language(field, [body_task], "the mug next to the bowl", encoder, cfg)
