@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from f3rm_drake.frames import rotation_angle_deg
+from f3rm_drake.frames import WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.grasping import (
     Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
     make_demos_from_ground_truth, make_task, retrieve_task, save_demos,
 )
-from f3rm_drake.grasping.gripper import hand_collision_points, hand_meshes
+from f3rm_drake.grasping.gripper import hand_collision_points, hand_hull_points, hand_meshes
 from f3rm_drake.grasping.synthetic import (
     BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )
@@ -113,6 +113,39 @@ def test_collision_rejects_a_hand_inside_geometry_and_keeps_a_free_one():
     free[:3, 3] = [0.5, 0.0, 0.1]  # beside the block (the hand is 6 cm thick along x, 20 cm wide along y)
     mask = collision_free_mask(block, np.stack([inside, free]), InferenceConfig(**FAST))
     assert mask.tolist() == [False, True]
+
+
+def test_a_hand_reaching_below_the_floor_is_rejected_though_its_fingers_are_not_checked():
+    far = BlobField(np.array([[0.7, 0.3, 0.3]]), 0.008, BODY[None], bounds=WS)  # nothing near the hand
+    cfg = InferenceConfig.language(**FAST)  # the palm alone is checked against density
+    assert not cfg.collision_include_fingers and cfg.hand_floor == WORKSPACE_MIN[2]
+    tip = 0.0089  # the fingertips end this far past G along the approach
+    down = np.diag([1.0, -1.0, -1.0])
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    tilted = down @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])  # about G's x: one finger goes down
+    X = np.tile(np.eye(4), (4, 1, 1))
+    X[:, :3, 3] = [0.4, 0.0, 0.0]
+    X[0, :3, :3], X[0, 2, 3] = down, cfg.hand_floor + tip + 0.001
+    X[1, :3, :3], X[1, 2, 3] = down, cfg.hand_floor + tip - 0.001
+    X[2, :3, :3], X[2, 2, 3] = down, 0.02
+    X[3, :3, :3], X[3, 2, 3] = tilted, 0.02  # the outer finger edge 6.6 cm out drops ~3.3 cm
+    assert collision_free_mask(far, X, cfg).tolist() == [True, False, True, False]
+    assert collision_free_mask(far, X, dataclasses.replace(cfg, hand_floor=None)).all()
+
+
+def test_optimised_poses_are_kept_above_the_floor_not_rejected_below_it(handle_task):
+    sunk = X_z(1.2, [0.42, 0.0, -0.04])  # the mug 4 cm into the table: its handle grasp reaches below the floor
+    hull = hand_hull_points()
+
+    def lowest(X):
+        return X[2, 3] + (hull @ X[:3, :3].T)[:, 2].min()
+
+    free = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST, hand_floor=None))
+    dt, _ = pose_error(free.grasps[0]["X_WG"], sunk @ mug_handle_grasp())
+    assert dt < 0.01 and lowest(free.grasps[0]["X_WG"]) < WORKSPACE_MIN[2], dt
+    kept = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST))
+    assert kept.grasps and kept.counts["below_floor"] == 0  # projected during optimisation, none dropped after
+    assert min(lowest(g["X_WG"]) for g in kept.grasps) >= WORKSPACE_MIN[2] - 1e-5
 
 
 def test_proposals_in_collision_are_dropped_before_optimisation(handle_task):

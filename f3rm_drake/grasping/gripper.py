@@ -88,6 +88,13 @@ def hand_collision_points(pitch: float, include_fingers: bool = True,
     return np.concatenate(points).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=8)
+def hand_hull_points(opening: float = MAX_FINGER_OPENING, use_meshes: bool = True) -> np.ndarray:
+    """(V, 3) vertices of the open hand's convex hull in G (its lowest point in any pose is one of them)."""
+    hull = trimesh.util.concatenate(list(hand_meshes(opening, use_meshes))).convex_hull
+    return np.asarray(hull.vertices, dtype=np.float32)
+
+
 def hand_display_mesh(opening: float = MAX_FINGER_OPENING) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) in G, faces (F, 3)) of the whole hand, for visualisation."""
     mesh = trimesh.util.concatenate(list(hand_meshes(opening)))

@@ -8,13 +8,16 @@ Pipeline, vectorised and chunked so memory stays bounded:
    than to every negative (pairwise softmax probability >= 0.5) are kept (with
    ``language_focus``, proposals start only from the most query-similar of them;
    with ``relations``, "A next to B" starts only on the A nearest to B);
-2. proposals: ``rotations_per_voxel`` uniformly random rotations per voxel,
-   scored once; the best ``max_poses`` go on;
+2. proposals: ``rotations_per_voxel`` uniformly random rotations per voxel
+   (raised where the hand would reach below ``hand_floor``), scored once; the
+   best ``max_poses`` go on;
 3. optimisation: Adam on (translation, axis-angle increment of the rotation)
    minimising J_pose = -cos(z_T, Z_M) (or J_lang = C_q * J_pose), pruning to
-   ``keep_fraction`` per step after ``prune_after`` steps, never below ``min_poses``;
+   ``keep_fraction`` per step after ``prune_after`` steps, never below ``min_poses``,
+   each step lifting the hand back above ``hand_floor``;
 4. collision: alpha at the voxelised Panda hand; a pose with at least
-   ``collision_max_points`` points of alpha >= ``collision_alpha`` is rejected.
+   ``collision_max_points`` points of alpha >= ``collision_alpha`` is rejected,
+   and so is one whose hand reaches below ``hand_floor`` (fingers in the table).
 
 Only the ``FeatureField`` interface is used. Deterministic for a ``seed``.
 """
@@ -31,7 +34,7 @@ import torch
 
 from f3rm_drake.fields.base import FeatureField
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
-from f3rm_drake.grasping.gripper import hand_collision_points
+from f3rm_drake.grasping.gripper import hand_collision_points, hand_hull_points
 from f3rm_drake.grasping.poses import pose_to_json, so3_exp, uniform_rotations
 from f3rm_drake.grasping.task import DEFAULT_VOXEL_SIZE, Task, alpha_from_density, field_device
 from f3rm_drake.grasping.voxels import FeatureCache, orthonormal_basis
@@ -57,6 +60,14 @@ class InferenceConfig:
     optima that the paper's 8 miss, at ~4x the proposal time (docs/grasping.md).
     ``collision_before_optimisation``: keep the best ``max_poses`` proposals
     whose hand is free (else the best, free or not).
+    ``hand_floor``: the lowest world height (m; the table top is z = 0) that any
+    point of the open hand may reach (None: no such check); the workspace's bottom,
+    5 mm. The density check does not catch fingertips sunk into the table when the
+    fingers are left out (language) or the field is thin there. 5 mm leaves the
+    planner's 2 mm contact clearance to IK's 3 mm tolerance, and lies below every
+    ground-truth grasp's lowest point (8.9 mm, screwdriver handles).
+    Proposals are raised above the floor and the optimisation keeps them there
+    (a projected step).
     ``feature_cache``: optimise against f_alpha cached at the voxels and
     projected on the task's subspace (see ``grasping.voxels``); the final
     ranking always uses exact field queries. ``False`` queries the field at
@@ -94,6 +105,7 @@ class InferenceConfig:
     collision_max_points: int = 10
     collision_include_fingers: bool = True
     collision_before_optimisation: bool = False
+    hand_floor: float | None = float(WORKSPACE_MIN[2])
     use_hand_meshes: bool = True
     num_results: int = 100
     chunk_points: int = 1 << 16
@@ -283,12 +295,13 @@ class _Pipeline:
         gen = torch.Generator().manual_seed(self.cfg.seed)
         n_r = self.cfg.rotations_per_voxel
         R0 = uniform_rotations(len(voxels) * n_r, gen).to(self.device, self.dtype)
-        t = voxels.repeat_interleave(n_r, dim=0)
+        t = self.lifted(voxels.repeat_interleave(n_r, dim=0), R0)
         cost = self.evaluate(t, R0, torch.zeros_like(t), query_points, cost_fn, backward=False)
         self.counts["proposals"] = len(t)
         order = torch.argsort(cost, stable=True)
         if self.cfg.collision_before_optimisation:  # the best max_poses whose hand is free (public code)
-            free, self.counts["proposals_checked"] = self.free_poses(t[order], R0[order], self.cfg.max_poses)
+            free, self.counts["proposals_checked"], self.counts["proposals_below_floor"] = self.free_poses(
+                t[order], R0[order], self.cfg.max_poses)
             self.counts["proposals_free"] = len(free)
             keep = order[free] if len(free) else order[: self.cfg.max_poses]  # all collide: _finish says so
         else:
@@ -311,6 +324,7 @@ class _Pipeline:
                     mi.mul_(b1).add_(p.grad, alpha=1 - b1)
                     vi.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
                     p -= cfg.lr * (mi / (1 - b1 ** step)) / ((vi / (1 - b2 ** step)).sqrt() + eps)
+                t.copy_(self.lifted(t, R0 @ so3_exp(omega)))  # projected: back above the floor
             n = len(t)
             if step > cfg.prune_after and cfg.keep_fraction < 1 and n > cfg.min_poses:
                 keep = torch.argsort(cost, stable=True)[: max(int(cfg.keep_fraction * n), cfg.min_poses)]
@@ -329,38 +343,62 @@ class _Pipeline:
         order = torch.argsort(cost, stable=True)
         return t[order], R[order], cost[order]
 
+    def hand_lowest(self, R: torch.Tensor) -> torch.Tensor:
+        """(N,) height of the open hand's lowest point above G's origin for rotations R."""
+        hull = torch.as_tensor(hand_hull_points(use_meshes=self.cfg.use_hand_meshes), device=R.device,
+                               dtype=R.dtype)
+        return (R[:, 2, :] @ hull.T).amin(1)  # world z of the hull vertex v, less t_z: R[2, :] . v
+
+    def lifted(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """``t`` raised where the open hand at (t, R) would reach below ``hand_floor``."""
+        if self.cfg.hand_floor is None:
+            return t
+        z = t[:, 2].clamp(min=self.cfg.hand_floor + 1e-6 - self.hand_lowest(R))
+        return torch.cat([t[:, :2], z[:, None]], 1)
+
+    def above_floor(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """(N,) True where no point of the open hand at (t, R) lies below ``hand_floor``."""
+        if self.cfg.hand_floor is None:
+            return torch.ones(len(t), dtype=torch.bool, device=t.device)
+        return t[:, 2] + self.hand_lowest(R) >= self.cfg.hand_floor
+
     @torch.no_grad()
-    def free_poses(self, t: torch.Tensor, R: torch.Tensor, limit: int) -> tuple[torch.Tensor, int]:
-        """Indices (in order) of the first ``limit`` poses whose hand is free of dense geometry,
-        and how many poses were checked to find them."""
+    def free_poses(self, t: torch.Tensor, R: torch.Tensor, limit: int) -> tuple[torch.Tensor, int, int]:
+        """Indices (in order) of the first ``limit`` poses whose hand is free of dense geometry
+        and above ``hand_floor``, how many poses were checked to find them, and how many of
+        those reached below the floor."""
         cfg = self.cfg
         hand = torch.as_tensor(hand_collision_points(cfg.voxel_size, cfg.collision_include_fingers,
                                                      use_meshes=cfg.use_hand_meshes), device=self.device,
                                dtype=self.dtype)
         per_chunk = max(1, cfg.chunk_points // len(hand))
         free: list[torch.Tensor] = []
-        checked = 0
+        checked = below = 0
         for i in range(0, len(t), per_chunk):
-            x = hand @ R[i:i + per_chunk].transpose(1, 2) + t[i:i + per_chunk, None]
+            t_i, R_i = t[i:i + per_chunk], R[i:i + per_chunk]
+            x = hand @ R_i.transpose(1, 2) + t_i[:, None]
             a = alpha_from_density(self.field.density(x.reshape(-1, 3)).to(self.dtype), cfg.voxel_size)
             hits = (a.reshape(len(x), -1) >= cfg.collision_alpha).sum(1)
-            free.append(i + torch.nonzero(hits < cfg.collision_max_points)[:, 0])
+            above = self.above_floor(t_i, R_i)
+            below += int((~above).sum())
+            free.append(i + torch.nonzero((hits < cfg.collision_max_points) & above)[:, 0])
             checked = i + len(x)
             if sum(len(f) for f in free) >= limit:
                 break
         idx = torch.cat(free)[:limit] if free else torch.zeros(0, dtype=torch.long, device=t.device)
-        return idx, checked
+        return idx, checked, below
 
     def collision_free(self, t: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
         """Indices (in order) of the first ``num_results`` collision-free poses."""
-        idx, self.counts["collision_checked"] = self.free_poses(t, R, self.cfg.num_results)
+        idx, self.counts["collision_checked"], self.counts["below_floor"] = self.free_poses(
+            t, R, self.cfg.num_results)
         self.counts["collision_free"] = len(idx)
         return idx
 
 
 def collision_free_mask(field: FeatureField, X_WG: np.ndarray, config: InferenceConfig | None = None) -> np.ndarray:
     """(P,) True where the voxelised open hand at pose X_WG[i] has fewer than
-    ``collision_max_points`` points with alpha >= ``collision_alpha``."""
+    ``collision_max_points`` points with alpha >= ``collision_alpha`` and stays above ``hand_floor``."""
     cfg = dataclasses.replace(config or InferenceConfig(), num_results=len(X_WG))
     pipe = _Pipeline(field, cfg)
     X = torch.as_tensor(np.asarray(X_WG), device=pipe.device, dtype=pipe.dtype)
@@ -423,7 +461,8 @@ def _finish(pipe: _Pipeline, result: GraspResult, grasps: list[dict]) -> GraspRe
     result.grasps = grasps
     if not grasps:
         result.reason = (f"all {pipe.counts.get('collision_checked', 0)} optimised poses collide with the scene "
-                         f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha})")
+                         f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha}; "
+                         f"{pipe.counts.get('below_floor', 0)} reach below the hand floor {pipe.cfg.hand_floor} m)")
     return _close(pipe, result)
 
 
