@@ -460,9 +460,11 @@ def _free_grasps(pipe: _Pipeline, t, R, cost) -> list[dict]:
 def _finish(pipe: _Pipeline, result: GraspResult, grasps: list[dict]) -> GraspResult:
     result.grasps = grasps
     if not grasps:
+        floor = ("" if pipe.cfg.hand_floor is None else
+                 f"; {pipe.counts.get('below_floor', 0)} reach below the hand floor {pipe.cfg.hand_floor} m")
         result.reason = (f"all {pipe.counts.get('collision_checked', 0)} optimised poses collide with the scene "
-                         f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha}; "
-                         f"{pipe.counts.get('below_floor', 0)} reach below the hand floor {pipe.cfg.hand_floor} m)")
+                         f"(>= {pipe.cfg.collision_max_points} hand voxels with alpha >= {pipe.cfg.collision_alpha}"
+                         f"{floor})")
     return _close(pipe, result)
 
 
