@@ -39,6 +39,12 @@ POSE_SEARCH = {"max_poses": 256, "min_poses": 64, "rotations_per_voxel": ROTATIO
 LANGUAGE_FOCUS = 0.1
 #: "A next to B" searched as the A nearest to B (not in the paper): 22/50, wrong-object grasps 3 against 7.
 LANGUAGE_RELATIONS = True
+#: The demos whose best pose fits the named object best, not the paper's nearest by text: on the scans of
+#: 2026-12-17 both mug tasks' features read as the demo mug, text sent 2 of 50 queries to the lip demos,
+#: and fit gave 18/50 against 13/50 (docs/evaluation.md).
+LANGUAGE_RETRIEVAL = "fit"
+#: The pipeline's additions to the paper's language inference (``InferenceConfig.language``).
+LANGUAGE_EXTRAS = {"language_focus": LANGUAGE_FOCUS, "relations": LANGUAGE_RELATIONS, "retrieval": LANGUAGE_RETRIEVAL}
 
 
 @dataclasses.dataclass
@@ -60,8 +66,7 @@ class PipelineConfig:
     #: Overrides of ``grasping.InferenceConfig`` (demo-driven / language).
     inference: dict = dataclasses.field(default_factory=lambda: dict(POSE_SEARCH))
     language: dict = dataclasses.field(
-        default_factory=lambda: {**POSE_SEARCH, "steps": 60, "language_focus": LANGUAGE_FOCUS,
-                                 "relations": LANGUAGE_RELATIONS})
+        default_factory=lambda: {**POSE_SEARCH, "steps": 60, **LANGUAGE_EXTRAS})
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 
