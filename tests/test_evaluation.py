@@ -187,3 +187,42 @@ def test_language_table_has_the_paper_layout_and_matches_records(tmp_path):
             assert row[tables.teacher_title(teacher)] == f"{sum(r['success'] for r in sel)}/{len(sel)}"
         assert rows[-1][tables.teacher_title(teacher)] == f"{sum(r['success'] for r in mine)}/{len(mine)}"
     assert "Table 2" in md and "missed" in md
+
+
+def test_a_sweep_with_other_settings_is_refused_where_records_were_made(tmp_path):
+    from f3rm_drake.systems.pipeline import PipelineConfig
+
+    specs = fewshot_trials("density", scenes=1, tasks=("mug_lip", "mug_handle"))
+    config = PipelineConfig(teacher="density")
+    harness.run_sweep(specs[:1], tmp_path, config, trial_fn=fake_trial, prepare=False, progress=False)
+    floorless = PipelineConfig(teacher="density", inference={**config.inference, "hand_floor": None})
+    with pytest.raises(ValueError, match="inference.hand_floor unset .* this run has inference.hand_floor=null"):
+        harness.run_sweep(specs, tmp_path, floorless, trial_fn=fake_trial, prepare=False, progress=False)
+    assert CALLS == [specs[0]["id"]]  # nothing ran
+    # the device, and the language settings a few-shot trial never reads, may differ
+    elsewhere = PipelineConfig(teacher="density", device="cuda", language={"steps": 1})
+    new = harness.run_sweep(specs, tmp_path, elsewhere, trial_fn=fake_trial, prepare=False, progress=False)
+    assert [r["id"] for r in new] == [specs[1]["id"]]
+
+
+def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypatch, capsys):
+    from f3rm_drake.cli import main
+
+    seen = {}
+
+    def fake_sweep(specs, out, config, workers=1):
+        seen[config.teacher] = config
+        return []
+
+    monkeypatch.setattr(harness, "run_sweep", fake_sweep)
+    monkeypatch.setattr(harness, "write_tables", lambda *a, **k: "")
+    args = ["eval", "--teacher", "density", "--scenes", "1", "--out", str(tmp_path)]
+    assert main([*args, "--protocol", "fewshot", "--inference", "hand_floor=null", "--inference", "steps=7"]) == 0
+    assert seen["density"].inference["hand_floor"] is None and seen["density"].inference["steps"] == 7
+    assert "hand_floor" not in seen["density"].language
+    assert main([*args[:2], "sim-oracle", *args[3:], "--protocol", "language", "--inference", "retrieval=text"]) == 0
+    assert seen["sim-oracle"].language["retrieval"] == "text" and "retrieval" not in seen["sim-oracle"].inference
+    for bad, why in (("hand_flor=0.01", "KEY one of"), ("steps=1.5", "steps must be of type int"),
+                     ("hand_floor", "KEY=VALUE")):
+        assert main([*args, "--protocol", "fewshot", "--inference", bad]) == 2
+        assert why in capsys.readouterr().err

@@ -23,6 +23,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=None, help="scan image width (default: 640)")
     parser.add_argument("--height", type=int, default=None, help="scan image height (default: 360)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--inference", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a grasping.InferenceConfig field for this protocol's inference, the value "
+                             "as JSON or else a string (e.g. hand_floor=null, retrieval=text); repeatable. "
+                             "Recorded in every trial; an --out made with other settings is refused")
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["key=value", ...]`` as a dict of ``InferenceConfig`` overrides (values JSON, else strings)."""
+    import dataclasses
+    import json
+
+    from f3rm_drake.grasping import InferenceConfig
+
+    defaults = {f.name: getattr(InferenceConfig(), f.name) for f in dataclasses.fields(InferenceConfig)}
+    del defaults["device"]
+    overrides = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in defaults:
+            raise ValueError(f"--inference {item!r}: expected KEY=VALUE with KEY one of "
+                             f"{', '.join(sorted(defaults))}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        default = defaults[key]
+        kind = {bool: bool, int: int, float: (int, float), str: str, tuple: list}.get(type(default))
+        if value is not None and kind and (not isinstance(value, kind) or isinstance(value, bool) != (kind is bool)):
+            raise ValueError(f"--inference {item!r}: {key} must be of type {type(default).__name__} "
+                             f"(default {default!r})")
+        overrides[key] = tuple(value) if isinstance(value, list) else value
+    return overrides
 
 
 def teacher_unavailable(name: str, protocol: str, device: str = "cpu") -> str | None:
@@ -59,10 +91,13 @@ def run(args: argparse.Namespace) -> int:
             specs += [{**s, "queries_per_scene": args.queries_per_scene}
                       for s in language_sessions(teacher, args.scenes)]
     sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
+    overrides = parse_overrides(args.inference)
+    section = "inference" if args.protocol == "fewshot" else "language"  # the PipelineConfig field overridden
     configs = {}
     for spec in specs:  # one pipeline config per teacher
-        configs.setdefault(spec["teacher"], PipelineConfig(teacher=spec["teacher"], field=args.field,
-                                                           device=args.device, **sizes))
+        config = PipelineConfig(teacher=spec["teacher"], field=args.field, device=args.device, **sizes)
+        setattr(config, section, {**getattr(config, section), **overrides})
+        configs.setdefault(spec["teacher"], config)
     for teacher, config in configs.items():
         mine = [s for s in specs if s["teacher"] == teacher]
         new = run_sweep(mine, args.out, config, workers=args.workers)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import multiprocessing
 import os
 import time
@@ -47,6 +48,46 @@ def is_done(out: Path, spec: dict) -> bool:
         return read_json(path).get("status") == "done"
     except ValueError:  # a torn file cannot happen (atomic writes) but is simply redone
         return False
+
+
+#: ``PipelineConfig`` fields that do not change a trial's outcome (free to differ on resume), and the
+#: inference settings a protocol does not use.
+UNCOMPARED_SETTINGS = ("device", "progress")
+UNUSED_SETTINGS = {"fewshot": "language", "language": "inference"}
+
+
+def _comparable(settings: dict, protocol: str) -> dict:
+    return {k: v for k, v in settings.items() if k not in (*UNCOMPARED_SETTINGS, UNUSED_SETTINGS.get(protocol))}
+
+
+def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
+    """Why the finished records of ``specs`` in ``out`` were made with settings other than ``config``
+    (the first difference found), or None: one table must not mix settings."""
+    if not dataclasses.is_dataclass(config):
+        return None
+    settings = json.loads(json.dumps(dataclasses.asdict(config)))  # tuples as lists, as read back from JSON
+    for spec in specs:
+        if not is_done(out, spec):
+            continue
+        mine = _comparable(settings, spec["protocol"])
+        theirs = _comparable(read_json(record_path(out, spec)).get("pipeline", {}), spec["protocol"])
+        for key in sorted(set(mine) | set(theirs)):
+            a, b = theirs.get(key, _UNSET), mine.get(key, _UNSET)
+            if a != b:
+                if isinstance(a, dict) and isinstance(b, dict):
+                    sub = next(k for k in sorted(set(a) | set(b)) if a.get(k, _UNSET) != b.get(k, _UNSET))
+                    key, a, b = f"{key}.{sub}", a.get(sub, _UNSET), b.get(sub, _UNSET)
+                return (f"{record_path(out, spec)} was made with {_setting(key, a)}, this run has "
+                        f"{_setting(key, b)}: use another --out for other settings (finished trials are "
+                        f"never redone, so one directory holds one setting)")
+    return None
+
+
+_UNSET = object()
+
+
+def _setting(key: str, value) -> str:
+    return f"{key} unset (its default)" if value is _UNSET else f"{key}={json.dumps(value)}"
 
 
 def ensure_scene(spec: dict, out: Path) -> Path:
@@ -198,6 +239,9 @@ def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, tria
     with its share of the cores as torch threads), writes each record atomically as it
     finishes, then the tables. Returns the new records."""
     out = Path(out)
+    conflict = settings_conflict(out, specs, config)
+    if conflict:
+        raise ValueError(conflict)
     pending = [s for s in specs if not is_done(out, s)]
     if prepare and pending:
         prepare_shared_scans(pending, out, config)
