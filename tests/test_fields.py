@@ -207,6 +207,19 @@ def test_scene_round_trip_is_identical(fusion_scene, scan):
     assert float(a["depth"].max()) > 0.2
 
 
+def test_fusion_training_is_reproducible_whatever_the_callers_rng(fusion_scene, scan, features):
+    # the heads' initial weights come from the seed: `make demo` twice gave two fields, and the demo task
+    # succeeded in one run and missed in the other
+    field, _ = fusion_scene
+    torch.manual_seed(1234)
+    again = train_field(scan, features, "fusion", config=SMALL_FUSION, progress=False, evaluate=False)
+    for key, value in field.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    other = train_field(scan, features, "fusion", config=SMALL_FUSION, progress=False, evaluate=False, seed=1)
+    key = "feature_head.mlp.0.weight"
+    assert not torch.equal(other.state_dict()[key], field.state_dict()[key])
+
+
 def test_truncated_or_mismatched_scene_fails_clearly(fusion_scene, tmp_path):
     _, out = fusion_scene
     bad = tmp_path / "truncated"

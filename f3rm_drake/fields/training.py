@@ -94,9 +94,11 @@ def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, fe
     sdf, grid_bounds = integrate_tsdf(dataset, frames, bounds, cfg.voxel_size, cfg.trunc_voxels, cfg.depth_max,
                                       progress)
     feature_dim = features.feature_dim if features is not None else _baseline_dim(teacher, cfg.color_head.hidden_dim)
-    field = FusionField(teacher, feature_dim, grid_bounds, sdf.shape, cfg.trunc_voxels * cfg.voxel_size,
-                        cfg.sigma_max, cfg.surface_width, cfg.color_head,
-                        cfg.feature_head if features is not None else None).to(device)
+    with torch.random.fork_rng(devices=[]):  # the heads' initial weights from ``seed``; the caller's RNG untouched
+        torch.manual_seed(seed)
+        field = FusionField(teacher, feature_dim, grid_bounds, sdf.shape, cfg.trunc_voxels * cfg.voxel_size,
+                            cfg.sigma_max, cfg.surface_width, cfg.color_head,
+                            cfg.feature_head if features is not None else None).to(device)
     field.set_sdf(torch.from_numpy(sdf).to(device))
     rng = np.random.default_rng(seed)
     pts, rgb_rays = depth_guided_samples(field, pixel_rays(dataset, frames, cfg.color_rays_per_view, rng, True),
