@@ -325,8 +325,26 @@ def make_marker(rng: np.random.Generator) -> SceneObject:
                        dims={"radius": r, "length": length})
 
 
+#: Spoon handle cross-section (width, thickness) and the height of its arch's crest above the table (m).
+SPOON_HANDLE = (0.012, 0.004)
+SPOON_CREST = 0.018
+
+
+def _bar(a: np.ndarray, b: np.ndarray, width: float, thickness: float) -> Primitive:
+    """A box from point ``a`` to point ``b`` (in the object's xz plane), ``width`` across in y."""
+    d = b - a
+    pitch = float(np.arctan2(-d[2], d[0]))  # about y: +x tilted toward +z for a rising bar
+    return box((float(np.hypot(d[0], d[2])), width, thickness), 0.5 * (a + b), rot_y(pitch))
+
+
 def make_spoon(rng: np.random.Generator) -> SceneObject:
-    """A metal / wooden spoon lying flat (a utensil, out of distribution)."""
+    """A metal / wooden / plastic spoon lying on its back (a utensil, out of distribution).
+
+    Like a real spoon on a table, the handle arches: it rises from the bowl's rim to a crest
+    ``SPOON_CREST`` high a third of the way along (frame ``handle_crest``, at the handle's centre
+    line, axes as the object's), then runs down to its end on the table. (A 4 mm flat slab, as
+    before, left nothing a parallel gripper could close on above the table.)
+    """
     material = choice(rng, ("metal", "wood", "plastic"))
     color = {"metal": "silver", "wood": "brown"}.get(material, choice(rng, ("white", "red", "black")))
     length = float(rng.uniform(0.13, 0.17))
@@ -334,12 +352,17 @@ def make_spoon(rng: np.random.Generator) -> SceneObject:
     handle_len = length - 2 * bowl_r[0]
     desc = f"a {color} {material} spoon"
     head = ellipsoid(bowl_r, (0.5 * handle_len + bowl_r[0] * 0.85, 0, bowl_r[2]))
-    handle = box((handle_len, 0.012, 0.004), (0, 0, 0.002))  # flat on the table, like the bowl
-    parts = [Part("handle", f"the handle of {desc}", "spoon handle", handle.mesh(), **look(color, material),
-                  collision=[handle]),
+    width, thickness = SPOON_HANDLE
+    rim = np.array([0.5 * handle_len + 0.004, 0.0, bowl_r[2] + 0.5 * thickness])
+    crest = np.array([0.5 * handle_len - handle_len / 3, 0.0, SPOON_CREST - 0.5 * thickness])
+    end = np.array([-0.5 * handle_len, 0.0, 0.5 * thickness])
+    neck, grip = _bar(rim, crest, 0.75 * width, thickness), _bar(crest, end, width, thickness)
+    handle_mesh = trimesh.util.concatenate([neck.mesh(), grip.mesh()])
+    parts = [Part("handle", f"the handle of {desc}", "spoon handle", handle_mesh, **look(color, material),
+                  collision=[neck, grip]),
              Part("head", desc, "spoon", head.mesh(), **look(color, material), collision=[head])]
     return SceneObject("spoon", desc, {"color": color, "material": material, "size": "small"}, parts, mass=0.04,
-                       dims={"length": length})
+                       frames_O={"handle_crest": transform(None, crest)}, dims={"length": length})
 
 
 # ----------------------------------------------------------------------------- cups and racks
