@@ -223,6 +223,6 @@ def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypat
     assert main([*args[:2], "sim-oracle", *args[3:], "--protocol", "language", "--inference", "retrieval=text"]) == 0
     assert seen["sim-oracle"].language["retrieval"] == "text" and "retrieval" not in seen["sim-oracle"].inference
     for bad, why in (("hand_flor=0.01", "KEY one of"), ("steps=1.5", "steps must be of type int"),
-                     ("hand_floor", "KEY=VALUE")):
+                     ("steps=null", "cannot be null"), ("hand_floor", "KEY=VALUE")):
         assert main([*args, "--protocol", "fewshot", "--inference", bad]) == 2
         assert why in capsys.readouterr().err

@@ -36,8 +36,8 @@ def parse_overrides(items: list[str]) -> dict:
 
     from f3rm_drake.grasping import InferenceConfig
 
-    defaults = {f.name: getattr(InferenceConfig(), f.name) for f in dataclasses.fields(InferenceConfig)}
-    del defaults["device"]
+    fields = {f.name: f for f in dataclasses.fields(InferenceConfig) if f.name != "device"}
+    defaults = {name: getattr(InferenceConfig(), name) for name in fields}
     overrides = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -49,6 +49,8 @@ def parse_overrides(items: list[str]) -> dict:
         except json.JSONDecodeError:
             value = text
         default = defaults[key]
+        if value is None and default is not None and "None" not in str(fields[key].type):
+            raise ValueError(f"--inference {item!r}: {key} cannot be null (type {fields[key].type})")
         kind = {bool: bool, int: int, float: (int, float), str: str, tuple: list}.get(type(default))
         if value is not None and kind and (not isinstance(value, kind) or isinstance(value, bool) != (kind is bool)):
             raise ValueError(f"--inference {item!r}: {key} must be of type {type(default).__name__} "
