@@ -342,8 +342,8 @@ def make_spoon(rng: np.random.Generator) -> SceneObject:
 
     Like a real spoon on a table, the handle arches: it rises from the bowl's rim to a crest
     ``SPOON_CREST`` high a third of the way along (frame ``handle_crest``, at the handle's centre
-    line, axes as the object's), then runs down to its end on the table. (A 4 mm flat slab, as
-    before, left nothing a parallel gripper could close on above the table.)
+    line, axes as the object's), then runs down to its end on the table; a top-down grasp closes on
+    the crest with the fingertips off the table.
     """
     material = choice(rng, ("metal", "wood", "plastic"))
     color = {"metal": "silver", "wood": "brown"}.get(material, choice(rng, ("white", "red", "black")))
@@ -357,9 +357,8 @@ def make_spoon(rng: np.random.Generator) -> SceneObject:
     crest = np.array([0.5 * handle_len - handle_len / 3, 0.0, SPOON_CREST - 0.5 * thickness])
     end = np.array([-0.5 * handle_len, 0.0, 0.5 * thickness])
     neck, grip = _bar(rim, crest, 0.75 * width, thickness), _bar(crest, end, width, thickness)
-    handle_mesh = trimesh.util.concatenate([neck.mesh(), grip.mesh()])
-    parts = [Part("handle", f"the handle of {desc}", "spoon handle", handle_mesh, **look(color, material),
-                  collision=[neck, grip]),
+    parts = [Part("handle", f"the handle of {desc}", "spoon handle", primitives_mesh([neck, grip]),
+                  **look(color, material), collision=[neck, grip]),
              Part("head", desc, "spoon", head.mesh(), **look(color, material), collision=[head])]
     return SceneObject("spoon", desc, {"color": color, "material": material, "size": "small"}, parts, mass=0.04,
                        frames_O={"handle_crest": transform(None, crest)}, dims={"length": length})
