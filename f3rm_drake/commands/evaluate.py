@@ -37,7 +37,8 @@ def parse_overrides(items: list[str]) -> dict:
     from f3rm_drake.grasping import InferenceConfig
 
     fields = {f.name: f for f in dataclasses.fields(InferenceConfig) if f.name != "device"}
-    defaults = {name: getattr(InferenceConfig(), name) for name in fields}
+    default_config = InferenceConfig()
+    defaults = {name: getattr(default_config, name) for name in fields}
     overrides = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -96,10 +97,10 @@ def run(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.inference)
     section = "inference" if args.protocol == "fewshot" else "language"  # the PipelineConfig field overridden
     configs = {}
-    for spec in specs:  # one pipeline config per teacher
-        config = PipelineConfig(teacher=spec["teacher"], field=args.field, device=args.device, **sizes)
+    for teacher in dict.fromkeys(s["teacher"] for s in specs):  # one pipeline config per teacher, in order
+        config = PipelineConfig(teacher=teacher, field=args.field, device=args.device, **sizes)
         setattr(config, section, {**getattr(config, section), **overrides})
-        configs.setdefault(spec["teacher"], config)
+        configs[teacher] = config
     for teacher, config in configs.items():
         mine = [s for s in specs if s["teacher"] == teacher]
         new = run_sweep(mine, args.out, config, workers=args.workers)

@@ -40,14 +40,20 @@ def record_path(out: Path, spec: dict) -> Path:
     return Path(out) / "trials" / f"{spec['id']}.json"
 
 
-def is_done(out: Path, spec: dict) -> bool:
+def finished_record(out: Path, spec: dict) -> dict | None:
+    """The record of ``spec`` in ``out`` if its trial finished, else None."""
     path = record_path(out, spec)
     if not path.is_file():
-        return False
+        return None
     try:
-        return read_json(path).get("status") == "done"
+        record = read_json(path)
     except ValueError:  # a torn file cannot happen (atomic writes) but is simply redone
-        return False
+        return None
+    return record if record.get("status") == "done" else None
+
+
+def is_done(out: Path, spec: dict) -> bool:
+    return finished_record(out, spec) is not None
 
 
 #: ``PipelineConfig`` fields that do not change a trial's outcome (free to differ on resume), and the
@@ -67,10 +73,11 @@ def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
         return None
     settings = json.loads(json.dumps(dataclasses.asdict(config)))  # tuples as lists, as read back from JSON
     for spec in specs:
-        if not is_done(out, spec):
+        record = finished_record(out, spec)
+        if record is None:
             continue
         mine = _comparable(settings, spec["protocol"])
-        theirs = _comparable(read_json(record_path(out, spec)).get("pipeline", {}), spec["protocol"])
+        theirs = _comparable(record.get("pipeline", {}), spec["protocol"])
         for key in sorted(set(mine) | set(theirs)):
             a, b = theirs.get(key, _UNSET), mine.get(key, _UNSET)
             if a != b:
