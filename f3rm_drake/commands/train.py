@@ -22,7 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feature-steps", type=int, default=None, help="nerf: feature distillation steps")
     parser.add_argument("--feature-encoding", default="hash", choices=["hash", "frequency"],
                         help="feature head input: hash grid + frequencies (paper) or frequencies only")
-    parser.add_argument("--pose-refinement", action="store_true", help="nerf: refine camera poses (SO3xR3)")
+    parser.add_argument("--pose-refinement", action="store_true",
+                        help="refine the camera poses (fusion: register the depth views by ICP and a pose graph "
+                             "first; nerf: SO3xR3 during training)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     parser.add_argument("--resume", action="store_true", help="nerf: continue from the last checkpoint")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from f3rm_drake.fields.heads import frequency_feature_head
     from f3rm_drake.fields.nerf import NerfConfig
 
-    config = FusionConfig() if args.field == "fusion" else NerfConfig(pose_refinement=args.pose_refinement)
+    config = (FusionConfig if args.field == "fusion" else NerfConfig)(pose_refinement=args.pose_refinement)
     if args.feature_encoding == "frequency":
         config = dataclasses.replace(config, feature_head=frequency_feature_head())
     if args.feature_steps is not None:
@@ -48,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     field = train_field(args.data, args.teacher, args.field, steps=args.steps, device=args.device, out=args.out,
                         config=config, resume=args.resume)
     shown = {k: v for k, v in field.metrics.items() if k not in ("config", "heldout_frames")}
+    if "pose_refinement" in shown:  # the poses themselves are in metrics.json
+        shown["pose_refinement"] = {k: v for k, v in shown["pose_refinement"].items() if k != "refined_X_WC"}
     print(json.dumps(shown, indent=1, default=str))
     print(f"scene written to {args.out}")
     return 0

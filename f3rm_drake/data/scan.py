@@ -142,6 +142,12 @@ class ScanDataset:
         """(N, 4, 4) camera-to-world poses, OpenCV convention."""
         return np.stack([f.X_WC for f in self.frames])
 
+    def with_poses(self, poses: dict[int, np.ndarray]) -> "ScanDataset":
+        """A view of the same scan whose frames ``poses`` names (index -> 4x4 X_WC) have those poses."""
+        frames = [dataclasses.replace(f, X_WC=np.asarray(poses[i], dtype=float)) if i in poses else f
+                  for i, f in enumerate(self.frames)]
+        return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth)
+
     @classmethod
     def load(cls, root: str | Path) -> "ScanDataset":
         """Reads and checks ``root/transforms.json``; raises ValueError on bad content."""

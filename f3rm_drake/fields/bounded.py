@@ -42,6 +42,8 @@ class BoundedField(FeatureField):
         self.near_plane = float(near_plane)  # m: rays start this far from the camera (training and rendering)
         self.render_chunk = 4096
         self.scan_path: str | None = None  # the scan it was trained on (recorded in the scene dir)
+        # with pose refinement: frame index -> refined X_WC (in metrics.json, not in the weights)
+        self.refined_poses: dict[int, np.ndarray] | None = None
         expected = {"density": 1, "rgb": 4, "intermediate": intermediate_dim}.get(teacher)
         if expected is not None and self.feature_dim != expected:
             raise ValueError(f"baseline teacher {teacher!r} has feature_dim {expected}, not {feature_dim}")

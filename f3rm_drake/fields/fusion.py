@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.heads import FieldHead, HeadConfig, color_head_config
@@ -45,6 +46,10 @@ class FusionConfig:
     color_rays_per_view: int = 4096
     lr: float = 1e-2
     depth_window: float = 0.008  # half-width (m) of the rendered window around the observed depth
+    # Register the depth views before fusing them (pairwise ICP and a pose graph, data.registration): for
+    # scans whose poses are off by more than a voxel (calibration error). The refined poses go to metrics.json.
+    pose_refinement: bool = False
+    registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
 
 
 def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, voxel: float,

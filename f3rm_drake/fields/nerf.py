@@ -124,8 +124,6 @@ class NerfField(BoundedField):
         # the cells the training views see (``rendering.seen_cells``): only they may be occupied; not saved
         self.register_buffer("trainable", torch.ones(self.occupancy.occupied.shape, dtype=torch.bool),
                              persistent=False)
-        # with pose refinement: frame index -> refined X_WC of the training frames (in metrics.json)
-        self.refined_poses: dict[int, np.ndarray] | None = None
 
     def _geo(self, x01: torch.Tensor) -> torch.Tensor:
         return self.geo_mlp(self.grid(x01))

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from f3rm_drake.data.registration import register_views, rigid_fit
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
@@ -213,17 +214,6 @@ def _pose_errors(X_a: np.ndarray, X_b: np.ndarray) -> dict[str, float]:
             "translation_mm_mean": float(1000 * np.linalg.norm(X_a[:, :3, 3] - X_b[:, :3, 3], axis=1).mean())}
 
 
-def _rigid_alignment(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray:
-    """The 4x4 rigid motion that best maps points ``p_src`` (N, 3) onto ``p_dst`` (least squares, Kabsch)."""
-    c_src, c_dst = p_src.mean(0), p_dst.mean(0)
-    U, _, Vt = np.linalg.svd((p_src - c_src).T @ (p_dst - c_dst))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    T = np.eye(4)
-    T[:3, :3] = Vt.T @ D @ U.T
-    T[:3, 3] = c_dst - T[:3, :3] @ c_src
-    return T
-
-
 def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray]) -> dict[str, Any]:
     """The refined training poses (``refined_X_WC``, frame index -> 4x4), how far refinement moved
     them, and, where the scan has its true poses (a simulated scan with pose noise:
@@ -239,7 +229,7 @@ def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray])
     if true is not None:
         true = np.asarray(true, dtype=float)[frames]
         report["error_before"], report["error_after"] = _pose_errors(written, true), _pose_errors(after, true)
-        T = _rigid_alignment(after[:, :3, 3], true[:, :3, 3])
+        T = rigid_fit(after[:, :3, 3], true[:, :3, 3])
         report["error_after_aligned"] = _pose_errors(T @ after, true)
         report["drift"] = _pose_errors(T[None], np.eye(4)[None])
     return report
@@ -259,9 +249,24 @@ def effective_config(field: str, config: Any = None, steps: int | None = None) -
 
 def trained_with(scene_dir: str | Path, config: Any) -> bool:
     """Whether the scene directory's ``metrics.json`` records exactly these settings (a cached
-    field trained with other settings is stale)."""
+    field trained with other settings is stale). A setting added after the field was trained
+    counts as its default (new settings default to the behaviour before them)."""
     recorded = (load_metrics(scene_dir) or {}).get("config")
-    return recorded == json.loads(json.dumps(dataclasses.asdict(config)))
+    if not isinstance(recorded, dict):
+        return False
+    as_json = lambda c: json.loads(json.dumps(dataclasses.asdict(c)))  # noqa: E731 (tuples as lists)
+    return _with_defaults(recorded, as_json(type(config)())) == as_json(config)
+
+
+def _with_defaults(recorded: dict, defaults: dict) -> dict:
+    """``recorded`` with the keys it lacks taken from ``defaults`` (nested dicts merged)."""
+    out = dict(recorded)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, dict) and isinstance(out[key], dict):
+            out[key] = _with_defaults(out[key], value)
+    return out
 
 
 def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
@@ -274,6 +279,8 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     a baseline name (``density``, ``rgb``, ``intermediate``), or ``FeatureMaps``.
     ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: a ``FusionConfig``
     or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint.
+    With pose refinement (either config's ``pose_refinement``) the refined poses go to the
+    metrics; a fusion field registers every view first and is evaluated at the registered poses.
     """
     scan_dir = Path(scan_dir)
     dataset = ScanDataset.load(scan_dir)
@@ -283,11 +290,17 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
     device = torch.device(device)
     t0 = time.perf_counter()
+    views = dataset  # the scan with the poses the field is built and evaluated with
     if field == "fusion":
         if resume:
             raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
-        result: BoundedField = build_fusion_field(dataset, train, teacher_name, features, box, config, device,
+        cfg = config or FusionConfig()
+        if cfg.pose_refinement:  # every view, the held-out ones too: they are evaluated at their registered poses
+            views = dataset.with_poses(register_views(dataset, box, config=cfg.registration, progress=progress))
+        result: BoundedField = build_fusion_field(views, train, teacher_name, features, box, cfg, device,
                                                   steps, progress, seed)
+        if cfg.pose_refinement:
+            result.refined_poses = dict(enumerate(views.poses))
     else:
         from f3rm_drake.fields.nerf import train_nerf_field
 
@@ -303,7 +316,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     if getattr(result, "refined_poses", None):
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
-        metrics.update(evaluate_field(result, dataset, held, features))
+        metrics.update(evaluate_field(result, views, held, features))
     if out is not None:
         result.save(str(out), metrics=metrics)
     result.metrics = metrics
