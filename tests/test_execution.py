@@ -196,13 +196,13 @@ def test_a_spoon_on_the_table_can_be_picked_by_its_handle(tmp_path):
     """The spoon's handle arches off the table, so a top-down grasp at its crest lifts the spoon
     with the fingertips above the hand floor (a flat 4 mm handle could not be picked at all)."""
     from f3rm_drake.grasping import InferenceConfig
-    from f3rm_drake.grasping.gripper import hand_hull_points
+    from f3rm_drake.grasping.gripper import hand_lowest_point
     from f3rm_drake.scenes import generate_scene
 
     scene = TrialScene.from_directory(generate_scene("language", seed=509, out_dir=tmp_path / "s509"))
     spoon = next(o for o in scene.ground_truth["objects"] if o["category"] == "spoon")
     crest = np.asarray(spoon["frames"]["handle_crest"])
     X = gripper_pose(np.array([0.0, 0.0, -1.0]), crest[:3, 1], crest[:3, 3])
-    assert X[2, 3] + (hand_hull_points() @ X[:3, :3].T)[:, 2].min() >= InferenceConfig().hand_floor
+    assert hand_lowest_point(X) >= InferenceConfig().hand_floor
     outcome = execute_grasp(scene, [X], "language", target=spoon["name"], config=FAST)
     assert outcome.success and outcome.touched_parts == ["handle"], outcome

@@ -15,7 +15,7 @@ from f3rm_drake.grasping import (
     Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
     make_demos_from_ground_truth, make_task, retrieve_task, save_demos,
 )
-from f3rm_drake.grasping.gripper import hand_collision_points, hand_hull_points, hand_meshes
+from f3rm_drake.grasping.gripper import hand_collision_points, hand_lowest_point, hand_meshes
 from f3rm_drake.grasping.synthetic import (
     BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )
@@ -135,17 +135,13 @@ def test_a_hand_reaching_below_the_floor_is_rejected_though_its_fingers_are_not_
 
 def test_optimised_poses_are_kept_above_the_floor_not_rejected_below_it(handle_task):
     sunk = X_z(1.2, [0.42, 0.0, -0.04])  # the mug 4 cm into the table: its handle grasp reaches below the floor
-    hull = hand_hull_points()
-
-    def lowest(X):
-        return X[2, 3] + (hull @ X[:3, :3].T)[:, 2].min()
 
     free = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST, hand_floor=None))
     dt, _ = pose_error(free.grasps[0]["X_WG"], sunk @ mug_handle_grasp())
-    assert dt < 0.02 and lowest(free.grasps[0]["X_WG"]) < WORKSPACE_MIN[2], dt  # 14 mm on a fresh venv here
+    assert dt < 0.02 and hand_lowest_point(free.grasps[0]["X_WG"]) < WORKSPACE_MIN[2], dt  # 14 mm on a fresh venv here
     kept = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST))
     assert kept.grasps and kept.counts["below_floor"] == 0  # projected during optimisation, none dropped after
-    assert min(lowest(g["X_WG"]) for g in kept.grasps) >= WORKSPACE_MIN[2] - 1e-5
+    assert min(hand_lowest_point(g["X_WG"]) for g in kept.grasps) >= WORKSPACE_MIN[2] - 1e-5
 
 
 def test_proposals_in_collision_are_dropped_before_optimisation(handle_task):

@@ -95,6 +95,12 @@ def hand_hull_points(opening: float = MAX_FINGER_OPENING, use_meshes: bool = Tru
     return np.asarray(hull.vertices, dtype=np.float32)
 
 
+def hand_lowest_point(X_WG: np.ndarray, opening: float = MAX_FINGER_OPENING, use_meshes: bool = True) -> float:
+    """World height (m) of the open hand's lowest point at the gripper pose ``X_WG`` (4x4)."""
+    X = np.asarray(X_WG, dtype=float)
+    return float(X[2, 3] + (hand_hull_points(opening, use_meshes) @ X[:3, :3].T)[:, 2].min())
+
+
 def hand_display_mesh(opening: float = MAX_FINGER_OPENING) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) in G, faces (F, 3)) of the whole hand, for visualisation."""
     mesh = trimesh.util.concatenate(list(hand_meshes(opening)))
