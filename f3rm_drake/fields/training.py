@@ -215,7 +215,7 @@ def _pose_errors(X_a: np.ndarray, X_b: np.ndarray) -> dict[str, float]:
 
 
 def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray]) -> dict[str, Any]:
-    """The refined training poses (``refined_X_WC``, frame index -> 4x4), how far refinement moved
+    """The refined poses (``refined_X_WC``, frame index -> 4x4), how far refinement moved
     them, and, where the scan has its true poses (a simulated scan with pose noise:
     ``cameras.true_X_WC`` in its ground truth), their mean error before and after; also after the
     rigid motion of all cameras that best aligns their centres with the true ones (refinement
