@@ -207,6 +207,7 @@ def test_a_sweep_with_other_settings_is_refused_where_records_were_made(tmp_path
 
 def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypatch, capsys):
     from f3rm_drake.cli import main
+    from f3rm_drake.systems.pipeline import PipelineConfig
 
     seen = {}
 
@@ -225,4 +226,9 @@ def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypat
     for bad, why in (("hand_flor=0.01", "KEY one of"), ("steps=1.5", "steps must be of type int"),
                      ("steps=null", "cannot be null"), ("hand_floor", "KEY=VALUE")):
         assert main([*args, "--protocol", "fewshot", "--inference", bad]) == 2
+        assert why in capsys.readouterr().err
+    assert main([*args, "--protocol", "fewshot", "--fusion", "steps=1000", "--fusion", "rays_per_batch=256"]) == 0
+    assert seen["density"].fusion == {**PipelineConfig().fusion, "steps": 1000, "rays_per_batch": 256}
+    for bad, why in (("feature_head={}", "KEY one of"), ("steps=many", "steps must be of type int")):
+        assert main([*args, "--protocol", "fewshot", "--fusion", bad]) == 2
         assert why in capsys.readouterr().err

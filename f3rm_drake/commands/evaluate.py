@@ -27,23 +27,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a grasping.InferenceConfig field for this protocol's inference, the value "
                              "as JSON or else a string (e.g. hand_floor=null, retrieval=text); repeatable. "
                              "Recorded in every trial; an --out made with other settings is refused")
+    parser.add_argument("--fusion", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a fields.fusion.FusionConfig field of every fusion field this sweep trains "
+                             "(e.g. steps=1000 rays_per_batch=256); repeatable. Cached fields trained otherwise are "
+                             "retrained; recorded and checked like --inference")
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """``["key=value", ...]`` as a dict of ``InferenceConfig`` overrides (values JSON, else strings)."""
+def parse_overrides(items: list[str], config_class=None, flag: str = "--inference") -> dict:
+    """``["key=value", ...]`` as a dict of overrides of the dataclass ``config_class`` (default
+    ``InferenceConfig``): values JSON, else strings; only its scalar and tuple fields (no nested
+    configs, no ``device``)."""
     import dataclasses
     import json
 
-    from f3rm_drake.grasping import InferenceConfig
-
-    fields = {f.name: f for f in dataclasses.fields(InferenceConfig) if f.name != "device"}
-    default_config = InferenceConfig()
+    if config_class is None:
+        from f3rm_drake.grasping import InferenceConfig as config_class
+    default_config = config_class()
+    fields = {f.name: f for f in dataclasses.fields(config_class)
+              if f.name != "device" and not dataclasses.is_dataclass(getattr(default_config, f.name))}
     defaults = {name: getattr(default_config, name) for name in fields}
     overrides = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or key not in defaults:
-            raise ValueError(f"--inference {item!r}: expected KEY=VALUE with KEY one of "
+            raise ValueError(f"{flag} {item!r}: expected KEY=VALUE with KEY one of "
                              f"{', '.join(sorted(defaults))}")
         try:
             value = json.loads(text)
@@ -51,10 +58,10 @@ def parse_overrides(items: list[str]) -> dict:
             value = text
         default = defaults[key]
         if value is None and default is not None and "None" not in str(fields[key].type):
-            raise ValueError(f"--inference {item!r}: {key} cannot be null (type {fields[key].type})")
+            raise ValueError(f"{flag} {item!r}: {key} cannot be null (type {fields[key].type})")
         kind = {bool: bool, int: int, float: (int, float), str: str, tuple: list}.get(type(default))
         if value is not None and kind and (not isinstance(value, kind) or isinstance(value, bool) != (kind is bool)):
-            raise ValueError(f"--inference {item!r}: {key} must be of type {type(default).__name__} "
+            raise ValueError(f"{flag} {item!r}: {key} must be of type {type(default).__name__} "
                              f"(default {default!r})")
         overrides[key] = tuple(value) if isinstance(value, list) else value
     return overrides
@@ -94,12 +101,18 @@ def run(args: argparse.Namespace) -> int:
             specs += [{**s, "queries_per_scene": args.queries_per_scene}
                       for s in language_sessions(teacher, args.scenes)]
     sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
+    from f3rm_drake.fields.fusion import FusionConfig
+
     overrides = parse_overrides(args.inference)
+    fusion = parse_overrides(args.fusion, FusionConfig, "--fusion")
+    if fusion and args.field != "fusion":
+        raise ValueError(f"--fusion applies to --field fusion, not {args.field}")
     section = "inference" if args.protocol == "fewshot" else "language"  # the PipelineConfig field overridden
     configs = {}
     for teacher in dict.fromkeys(s["teacher"] for s in specs):  # one pipeline config per teacher, in order
         config = PipelineConfig(teacher=teacher, field=args.field, device=args.device, **sizes)
         setattr(config, section, {**getattr(config, section), **overrides})
+        config.fusion = {**config.fusion, **fusion}
         configs[teacher] = config
     for teacher, config in configs.items():
         mine = [s for s in specs if s["teacher"] == teacher]
