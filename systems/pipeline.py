@@ -56,7 +56,7 @@ class PipelineConfig:
     views: int = 30
     width: int = 640
     height: int = 360
-    #: Distillation steps (None: the field's default, fusion 200). 30 steps left the
+    #: Distillation steps (None: the field's default, fusion 1000). 30 steps left the
     #: sim-oracle features nearly constant (cos to "a green glass mug" 0.38 on the mug
     #: and on the plates alike), so no voxel passed the language filter.
     field_steps: int | None = None

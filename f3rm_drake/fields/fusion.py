@@ -36,12 +36,11 @@ class FusionConfig:
     surface_width: float = 0.0015
     feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
-    # At 200 x 2048 a small object (a ball, a spoon) can take a big neighbour's feature (held-out
-    # object-mean cosine 0.89 on two oracle language scenes); steps=1000, rays_per_batch=256 learns
-    # them all (0.96-0.98), but with such fields the oracle's language protocol did worse, by text
-    # and by fit retrieval alike (docs/fields.md), so the default stays
-    steps: int = 200
-    rays_per_batch: int = 2048
+    # Adam steps, not rays, are what small objects need: at 200 x 2048 a ball or a spoon took a big
+    # neighbour's feature (held-out object-mean cosine 0.89 on two oracle language scenes), 1000 x 256
+    # learns them all (0.96-0.98), and with today's inference both protocols gain (docs/fields.md)
+    steps: int = 1000
+    rays_per_batch: int = 256
     samples_per_ray: int = 1  # one point at the median of the ray's rendering weights (2 gave the same quality)
     color_rays_per_view: int = 4096
     lr: float = 1e-2
