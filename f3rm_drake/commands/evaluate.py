@@ -85,6 +85,7 @@ def teacher_unavailable(name: str, protocol: str, device: str = "cpu") -> str | 
 def run(args: argparse.Namespace) -> int:
     from f3rm_drake.evaluation.harness import run_sweep, write_tables
     from f3rm_drake.evaluation.protocols import fewshot_trials, language_sessions
+    from f3rm_drake.fields.fusion import FusionConfig
     from f3rm_drake.scenes import TASK_FAMILIES
     from f3rm_drake.systems.pipeline import PipelineConfig
 
@@ -101,8 +102,6 @@ def run(args: argparse.Namespace) -> int:
             specs += [{**s, "queries_per_scene": args.queries_per_scene}
                       for s in language_sessions(teacher, args.scenes)]
     sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
-    from f3rm_drake.fields.fusion import FusionConfig
-
     overrides = parse_overrides(args.inference)
     fusion = parse_overrides(args.fusion, FusionConfig, "--fusion")
     if fusion and args.field != "fusion":
