@@ -88,9 +88,9 @@ def view_pairs(X_WC: np.ndarray, neighbours: int) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def register_views(dataset: ScanDataset, box: np.ndarray, frames: list[int] | None = None,
-                   config: RegistrationConfig | None = None, progress: bool = False) -> dict[int, np.ndarray]:
-    """Refined camera-to-world poses of ``frames`` (default all) of a scan with depth (see module doc).
+def register_views(dataset: ScanDataset, box: np.ndarray, config: RegistrationConfig | None = None,
+                   progress: bool = False) -> dict[int, np.ndarray]:
+    """Refined camera-to-world poses (frame index -> 4x4) of every view of a scan with depth (see module doc).
 
     ``box``: (2, 3) world box whose points are registered (the scene, not the far background).
     A view no accepted edge reaches keeps its written pose.
@@ -99,19 +99,18 @@ def register_views(dataset: ScanDataset, box: np.ndarray, frames: list[int] | No
 
     reg = o3d.pipelines.registration
     cfg = config or RegistrationConfig()
-    frames = list(range(len(dataset))) if frames is None else list(frames)
     if not dataset.has_depth:
         raise ValueError(f"registering the views needs depth images; scan {dataset.root} has none for some frames")
-    if len(frames) < 2:
-        raise ValueError(f"registering the views needs at least 2 frames, got {len(frames)}")
+    if len(dataset) < 2:
+        raise ValueError(f"registering the views needs at least 2 frames, got {len(dataset)}")
     grown = np.asarray(box, dtype=float) + [[-cfg.margin], [cfg.margin]]
-    written = np.stack([dataset.frames[i].X_WC for i in frames])
+    written = dataset.poses
     clouds = [_view_cloud(dataset, i, grown, cfg.voxel_size)
-              for i in tqdm(frames, desc="registration: views", disable=not progress, leave=False)]
+              for i in tqdm(range(len(dataset)), desc="registration: views", disable=not progress, leave=False)]
     graph = reg.PoseGraph()
     for X in written:
         graph.nodes.append(reg.PoseGraphNode(X))
-    linked = np.zeros(len(frames), dtype=bool)
+    linked = np.zeros(len(dataset), dtype=bool)
     v = cfg.voxel_size
     for a, b in tqdm(view_pairs(written, cfg.neighbours), desc="registration: pairs", disable=not progress,
                      leave=False):
@@ -144,4 +143,4 @@ def register_views(dataset: ScanDataset, box: np.ndarray, frames: list[int] | No
     refined = np.stack([np.asarray(node.pose) for node in graph.nodes])
     gauge = _scene_gauge([np.asarray(c.points) for c in clouds], refined, written, linked)
     refined = np.where(linked[:, None, None], gauge @ refined, written)
-    return {i: refined[n] for n, i in enumerate(frames)}
+    return dict(enumerate(refined))

@@ -295,12 +295,12 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
         if resume:
             raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
         cfg = config or FusionConfig()
-        if cfg.pose_refinement:  # every view, the held-out ones too: they are evaluated at their registered poses
-            views = dataset.with_poses(register_views(dataset, box, config=cfg.registration, progress=progress))
+        # every view, the held-out ones too: they are evaluated at their registered poses
+        refined = register_views(dataset, box, cfg.registration, progress) if cfg.pose_refinement else None
+        views = dataset.with_poses(refined) if refined else dataset
         result: BoundedField = build_fusion_field(views, train, teacher_name, features, box, cfg, device,
                                                   steps, progress, seed)
-        if cfg.pose_refinement:
-            result.refined_poses = dict(enumerate(views.poses))
+        result.refined_poses = refined
     else:
         from f3rm_drake.fields.nerf import train_nerf_field
 
@@ -313,7 +313,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
                                "device": str(device)}
     metrics["config"] = dataclasses.asdict(effective_config(field, config, steps))
-    if getattr(result, "refined_poses", None):
+    if result.refined_poses:
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
         metrics.update(evaluate_field(result, views, held, features))
