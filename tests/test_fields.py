@@ -591,3 +591,31 @@ def test_fusion_recovers_depth_of_a_drake_scan(tiny_scan):
     cfg = FusionConfig(**{**SMALL_FUSION.__dict__, "steps": 2})
     field = train_field(tiny_scan, "density", "fusion", config=cfg, progress=False)
     assert field.metrics["depth_error_median_m"] < 0.005, field.metrics
+
+
+def test_tsdf_keeps_no_solid_voxel_that_a_view_sees_as_free_space(tiny_scan):
+    """Every view updates every TSDF block: no voxel counted inside (sdf < 0) lies clearly in
+    front of the surface that some view sees through it (integrating each view into the blocks near
+    its own surface only left such voxels unobserved, hence solid: phantom walls near objects)."""
+    from scipy import ndimage
+
+    from f3rm_drake.fields.fusion import integrate_tsdf
+    from f3rm_drake.fields.training import field_bounds
+
+    ds = ScanDataset.load(tiny_scan)
+    voxel, trunc_voxels = 0.004, 4.0
+    sdf, grid = integrate_tsdf(ds, list(range(len(ds))), field_bounds(ds), voxel, trunc_voxels, 3.0)
+    k, j, i = np.nonzero(sdf < 0)
+    x_W = grid[0] + voxel * np.stack([i, j, k], 1)
+    seen_free = np.zeros(len(x_W), dtype=bool)
+    for f in range(len(ds)):
+        X_CW = np.linalg.inv(ds.frames[f].X_WC)
+        p_C = x_W @ X_CW[:3, :3].T + X_CW[:3, 3]
+        uv = p_C @ ds.intrinsics.K.T
+        u, v = (np.round(uv[:, :2] / uv[:, 2:]).astype(int).T)
+        inside = (p_C[:, 2] > 0) & (u >= 0) & (u < ds.intrinsics.width) & (v >= 0) & (v < ds.intrinsics.height)
+        # the nearest depth around the pixel, so that voxels at silhouettes do not count
+        depth = ndimage.minimum_filter(np.where(ds.load_mask(f), ds.load_depth(f), 0.0), size=3)
+        d = depth[v[inside], u[inside]]
+        seen_free[np.nonzero(inside)[0]] |= (d > 0) & (d - p_C[inside, 2] > 2 * trunc_voxels * voxel)
+    assert len(x_W) > 1000 and seen_free.sum() == 0, (len(x_W), int(seen_free.sum()))

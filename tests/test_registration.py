@@ -70,11 +70,15 @@ def test_registration_needs_depth(tiny_scan):
         register_views(ds, field_bounds(ds))
 
 
-def test_a_setting_added_after_a_field_was_trained_counts_as_its_default(tmp_path):
+def test_a_cached_field_is_stale_unless_trained_with_these_settings_and_revision(tmp_path):
     recorded = json.loads(json.dumps(dataclasses.asdict(FusionConfig())))
     del recorded["pose_refinement"], recorded["registration"]  # a field trained before these settings existed
-    (tmp_path / "metrics.json").write_text(json.dumps({"format": "f3rm-drake-field-metrics", "version": 1,
-                                                       "config": recorded}))
+    metrics = {"format": "f3rm-drake-field-metrics", "version": 1, "field": "fusion", "revision": 2,
+               "config": recorded}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert trained_with(tmp_path, FusionConfig())
     assert not trained_with(tmp_path, FusionConfig(pose_refinement=True))
     assert not trained_with(tmp_path, FusionConfig(steps=201))
+    del metrics["revision"]  # trained before the TSDF integration was mended (training revision 1)
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert not trained_with(tmp_path, FusionConfig())

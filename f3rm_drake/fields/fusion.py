@@ -68,11 +68,22 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
         voxel_size=voxel, block_resolution=8, block_count=max(20000, int(np.prod(n) / 512 * 2)),
         device=o3c.Device("CPU:0"))
     K = o3c.Tensor(dataset.intrinsics.K, dtype=o3c.float64)
-    for i in tqdm(frames, desc="tsdf", disable=not progress, leave=False):
+
+    def view(i: int):
         masked_depth = np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0).astype(np.float32)
-        depth = o3d.t.geometry.Image(o3c.Tensor(masked_depth))
-        extrinsic = o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64)
-        blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, depth_max, trunc_voxels)
+        return (o3d.t.geometry.Image(o3c.Tensor(masked_depth)),
+                o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64))
+
+    # Every view updates every block near any view's surface: a block near one view's surface that
+    # another view sees as free space in front of its own surface must record it as free (integrating
+    # each view into its own blocks only left such voxels unobserved, hence solid: phantom walls).
+    blocks = []
+    for i in tqdm(frames, desc="tsdf blocks", disable=not progress, leave=False):
+        depth, extrinsic = view(i)
+        blocks.append(vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, depth_max, trunc_voxels).numpy())
+    blocks = o3c.Tensor(np.unique(np.concatenate(blocks), axis=0))
+    for i in tqdm(frames, desc="tsdf", disable=not progress, leave=False):
+        depth, extrinsic = view(i)
         vbg.integrate(blocks, depth, K, extrinsic, 1.0, depth_max, trunc_voxels)
     coords, flat = vbg.voxel_coordinates_and_flattened_indices()
     coords = coords.numpy()

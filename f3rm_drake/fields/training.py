@@ -22,6 +22,10 @@ from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.teachers.base import FeatureMaps
 
 FIELD_KINDS = ("fusion", "nerf")
+#: Revision of each kind's training code, recorded in metrics.json; a field cached by an older revision is
+#: stale. fusion 2: every view is integrated into every TSDF block (1 integrated a view into the blocks near
+#: its own surface only, so space one view saw free but another view's blocks held stayed solid).
+TRAINING_REVISION = {"fusion": 2, "nerf": 1}
 #: Every HOLDOUT_EVERY-th frame (0, 10, 20, ...) is held out for the metrics.
 HOLDOUT_EVERY = 10
 #: The field's box extends this far below the workspace so it holds the table top (z = 0).
@@ -248,11 +252,13 @@ def effective_config(field: str, config: Any = None, steps: int | None = None) -
 
 
 def trained_with(scene_dir: str | Path, config: Any) -> bool:
-    """Whether the scene directory's ``metrics.json`` records exactly these settings (a cached
-    field trained with other settings is stale). A setting added after the field was trained
+    """Whether the scene directory's ``metrics.json`` records exactly these settings and this
+    ``TRAINING_REVISION`` (a cached field trained otherwise is stale). A setting added after the field was trained
     counts as its default (new settings default to the behaviour before them)."""
-    recorded = (load_metrics(scene_dir) or {}).get("config")
-    if not isinstance(recorded, dict):
+    metrics = load_metrics(scene_dir) or {}
+    recorded = metrics.get("config")
+    kind = "fusion" if isinstance(config, FusionConfig) else "nerf"
+    if not isinstance(recorded, dict) or metrics.get("revision", 1) != TRAINING_REVISION[kind]:
         return False
     as_json = lambda c: json.loads(json.dumps(dataclasses.asdict(c)))  # noqa: E731 (tuples as lists)
     return _with_defaults(recorded, as_json(type(config)())) == as_json(config)
@@ -310,6 +316,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     result.quantize_().eval()
     result.scan_path = str(scan_dir.resolve())
     metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
+                               "revision": TRAINING_REVISION[field],
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
                                "device": str(device)}
     metrics["config"] = dataclasses.asdict(effective_config(field, config, steps))
