@@ -69,7 +69,7 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
         device=o3c.Device("CPU:0"))
     K = o3c.Tensor(dataset.intrinsics.K, dtype=o3c.float64)
 
-    def view(i: int):
+    def depth_and_extrinsic(i: int):
         masked_depth = np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0).astype(np.float32)
         return (o3d.t.geometry.Image(o3c.Tensor(masked_depth)),
                 o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64))
@@ -79,11 +79,11 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
     # each view into its own blocks only left such voxels unobserved, hence solid: phantom walls).
     blocks = []
     for i in tqdm(frames, desc="tsdf blocks", disable=not progress, leave=False):
-        depth, extrinsic = view(i)
+        depth, extrinsic = depth_and_extrinsic(i)
         blocks.append(vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, depth_max, trunc_voxels).numpy())
     blocks = o3c.Tensor(np.unique(np.concatenate(blocks), axis=0))
     for i in tqdm(frames, desc="tsdf", disable=not progress, leave=False):
-        depth, extrinsic = view(i)
+        depth, extrinsic = depth_and_extrinsic(i)
         vbg.integrate(blocks, depth, K, extrinsic, 1.0, depth_max, trunc_voxels)
     coords, flat = vbg.voxel_coordinates_and_flattened_indices()
     coords = coords.numpy()
