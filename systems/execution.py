@@ -495,7 +495,7 @@ class Trial:
         path = planner.plan_path(q_now, q_pre)
         if path is None:
             return "no collision-free path to the pre-place"
-        to_pre = planner.time_path(path, cfg.speed)
+        to_pre = planner.time_path(path, cfg.carry_speed)
         t_open = (to_pre.end_time() - to_pre.start_time()) + (down.end_time() - down.start_time())
         arm = [to_pre, down]
         if release:

@@ -68,6 +68,9 @@ class PlanningConfig:
     #: Fractions of the Panda's joint velocity / acceleration limits.
     speed: float = 0.5
     approach_speed: float = 0.15
+    #: ... while the hand carries what it lifted (to the bin, to the rack): at ``speed`` a spoon held
+    #: by its bowl left the hand on the way to the bin, at 0.25 it arrived (docs/evaluation.md).
+    carry_speed: float = 0.25
     seed: int = 0
 
 

@@ -102,6 +102,10 @@ def test_a_grasped_object_is_dropped_into_the_bin(mug_scene):
     assert outcome.success and outcome.held_objects == ["mug_0"], outcome
     assert not object_in_bin(trial.object_poses()["mug_0"].translation())
     assert trial.drop_in_bin(outcome.held_objects) == "ok"
+    arm = trial.station.commander.arm  # the carry to the bin, lowered, released: at most carry_speed
+    qdot = np.array([arm.EvalDerivative(t, 1).ravel()[:7] for t in np.linspace(arm.start_time(), arm.end_time(), 400)])
+    v_max = trial.station.plant.GetVelocityUpperLimits()[:7]
+    assert np.max(np.abs(qdot) / v_max) <= FAST.planning.carry_speed + 0.01
     trial.station.advance_to(trial.station.time() + 1.0)
     assert object_in_bin(trial.object_poses()["mug_0"].translation())
 
