@@ -252,13 +252,12 @@ def effective_config(field: str, config: Any = None, steps: int | None = None) -
 
 
 def trained_with(scene_dir: str | Path, config: Any) -> bool:
-    """Whether the scene directory's ``metrics.json`` records exactly these settings and this
-    ``TRAINING_REVISION`` (a cached field trained otherwise is stale). A setting added after the field was trained
-    counts as its default (new settings default to the behaviour before them)."""
+    """Whether the scene directory's ``metrics.json`` records exactly these settings and its kind's current
+    ``TRAINING_REVISION`` (a cached field trained otherwise is stale). A setting added after the field was
+    trained counts as its default (new settings default to the behaviour before them)."""
     metrics = load_metrics(scene_dir) or {}
     recorded = metrics.get("config")
-    kind = "fusion" if isinstance(config, FusionConfig) else "nerf"
-    if not isinstance(recorded, dict) or metrics.get("revision", 1) != TRAINING_REVISION[kind]:
+    if not isinstance(recorded, dict) or metrics.get("revision", 1) != TRAINING_REVISION.get(metrics.get("field")):
         return False
     as_json = lambda c: json.loads(json.dumps(dataclasses.asdict(c)))  # noqa: E731 (tuples as lists)
     return _with_defaults(recorded, as_json(type(config)())) == as_json(config)
