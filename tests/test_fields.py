@@ -366,10 +366,14 @@ def test_nerf_trains_on_unmasked_pixels_only(scan, features, tmp_path):
     assert field.metrics["psnr"] >= NERF_MIN_PSNR, field.metrics
 
 
-def test_nerf_pose_refinement_trains_on_a_masked_scan(scan, features, tmp_path):
+def test_nerf_pose_refinement_without_depth_refines_the_training_poses(scan, features, tmp_path):
     from f3rm_drake.fields.nerf import NerfConfig
 
     masked, poisoned = _masked_copy(scan, tmp_path / "masked", features)
+    meta = json.loads((masked / "transforms.json").read_text())
+    for frame in meta["frames"]:  # an RGB scan: nothing to register, so SO3xR3 while training
+        del frame["depth_file_path"]
+    (masked / "transforms.json").write_text(json.dumps(meta))
     cfg = NerfConfig(**TINY_NERF, steps=20, feature_steps=10, pose_refinement=True)
     m = train_field(masked, poisoned, "nerf", config=cfg, progress=False).metrics  # stage 2 from refined poses
     assert np.isfinite(m["psnr"]) and m["feature_cosine_mean"] > 0.5, m

@@ -1,4 +1,4 @@
-"""Registration of a scan's depth views (data.registration) and its use by the fusion field."""
+"""Registration of a scan's depth views (data.registration) and its use by the fusion and nerf fields."""
 
 from __future__ import annotations
 
@@ -61,6 +61,23 @@ def test_a_fusion_field_on_registered_views_renders_the_truth_better(noisy_scan)
     assert "pose_refinement" not in fields[False].metrics
     psnr = {refine: evaluate_field(f, truth, held, None)["psnr"] for refine, f in fields.items()}
     assert psnr[True] > psnr[False] + 1.0, psnr  # at the true held-out poses
+
+
+def test_a_nerf_on_a_scan_with_depth_trains_on_its_registered_views(noisy_scan, monkeypatch):
+    import f3rm_drake.fields.nerf as nerf
+
+    trained_on, train_nerf_field = [], nerf.train_nerf_field
+
+    def recording(views, *args, **kwargs):  # the poses the nerf is given
+        trained_on.append(views.poses)
+        return train_nerf_field(views, *args, **kwargs)
+
+    monkeypatch.setattr(nerf, "train_nerf_field", recording)
+    cfg = nerf.cpu_config(40, steps=4, feature_steps=0, pose_refinement=True)
+    r = train_field(noisy_scan, "density", "nerf", config=cfg, progress=False).metrics["pose_refinement"]
+    refined = np.stack([r["refined_X_WC"][str(i)] for i in range(len(ScanDataset.load(noisy_scan)))])
+    np.testing.assert_allclose(trained_on[0], refined)  # every view registered, the held-out ones too
+    assert r["error_after"]["translation_mm_mean"] < 0.4 * r["error_before"]["translation_mm_mean"], r
 
 
 def test_registration_needs_depth(tiny_scan):

@@ -1,11 +1,14 @@
 """Registration benchmark: a scan with simulated pose error, its depth views registered
-(``data.registration``), and fusion fields built on the written, the registered and the true poses,
+(``data.registration``), and fields built on the written, the registered and the true poses,
 all evaluated at the TRUE held-out poses.
 
 ``python -m f3rm_drake.bench registration [--scan DIR] [--task mug_handle --seed 100 --views 50
---width 640 --height 360 --pose-noise 1.0 0.01 --noise-seed 0] [--teacher sim-oracle]``. ``--scan``
+--width 640 --height 360 --pose-noise 1.0 0.01 --noise-seed 0] [--teacher sim-oracle]
+[--field fusion|nerf --nerf-steps 300 --nerf-feature-steps 300]``. ``--scan``
 must hold its true poses (``ground_truth.json["cameras"]["true_X_WC"]``, as written by
 ``f3rm-drake scan --pose-noise``); without it a generated scene is scanned with that noise.
+``--field nerf`` trains ``nerf.cpu_config`` at the scan's width (use ``--width 320 --height 180``
+on a CPU) and adds a fourth field: the written poses with the nerf's own SO3xR3 refinement.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--pose-noise", type=float, nargs=2, default=(1.0, 0.01), metavar=("ROT_DEG", "TRANS_M"))
     p.add_argument("--noise-seed", type=int, default=0)
     p.add_argument("--teacher", default="sim-oracle", help="teacher whose features the fields distil")
+    p.add_argument("--field", choices=("fusion", "nerf"), default="fusion", help="the field built on each set of poses")
+    p.add_argument("--nerf-steps", type=int, default=300, help="nerf: RGB steps")
+    p.add_argument("--nerf-feature-steps", type=int, default=300, help="nerf: feature distillation steps")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         scan = args.scan or _scan(args, Path(tmp))
@@ -67,16 +73,30 @@ def main(argv: list[str]) -> int:
         report = pose_refinement_report(dataset, registered)
         print_table([{"poses": k, **v} for k, v in report.items() if k != "refined_X_WC"],
                     title=f"registration of {len(dataset)} views in {register_s:.1f} s (error: against the true poses)")
+        teacher = features.teacher if features else args.teacher
+        builds = [("written (noisy)", dataset, False), ("registered", dataset.with_poses(registered), False),
+                  ("true", truth, False)]
+        if args.field == "nerf":
+            from f3rm_drake.fields.nerf import cpu_config, train_nerf_field
+
+            builds.insert(1, ("written + SO3xR3", dataset, True))
         rows = []
-        for name, views in (("written (noisy)", dataset), ("registered", dataset.with_poses(registered)),
-                            ("true", truth)):
+        for name, views, so3 in builds:
             t0 = time.perf_counter()
-            field = build_fusion_field(views, train, features.teacher if features else args.teacher, features, box,
-                                       progress=False)
+            if args.field == "fusion":
+                field = build_fusion_field(views, train, teacher, features, box, progress=False)
+            else:
+                cfg = cpu_config(dataset.intrinsics.width, feature_steps=args.nerf_feature_steps, pose_refinement=so3)
+                field = train_nerf_field(views, train, teacher, features, box, cfg, steps=args.nerf_steps,
+                                         progress=True)
             build_s = time.perf_counter() - t0
             m = evaluate_field(field.quantize_().eval(), truth, held, features)
-            rows.append({"poses": name, "field_build_s": build_s, "psnr_db": m.get("psnr"),
-                         "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
-                         "feat_cos_object_mean": m.get("feature_cosine_object_mean")})
-        print_table(rows, title="fusion fields on each set of poses, evaluated at the true held-out poses")
+            row = {"poses": name, "field_build_s": build_s, "psnr_db": m.get("psnr"),
+                   "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
+                   "feat_cos_object_mean": m.get("feature_cosine_object_mean")}
+            if so3:  # where the nerf's own refinement left the training poses
+                error = pose_refinement_report(dataset, field.refined_poses)["error_after"]
+                row["poses"] += f" (left {error['rotation_deg_mean']:.2f} deg / {error['translation_mm_mean']:.1f} mm)"
+            rows.append(row)
+        print_table(rows, title=f"{args.field} fields on each set of poses, evaluated at the true held-out poses")
     return 0

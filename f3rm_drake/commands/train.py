@@ -23,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feature-encoding", default="hash", choices=["hash", "frequency"],
                         help="feature head input: hash grid + frequencies (paper) or frequencies only")
     parser.add_argument("--pose-refinement", action="store_true",
-                        help="refine the camera poses (fusion: register the depth views by ICP and a pose graph "
-                             "first; nerf: SO3xR3 during training)")
+                        help="refine the camera poses (a scan with depth: register the depth views by ICP and a "
+                             "pose graph first; nerf without depth: SO3xR3 during training)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     parser.add_argument("--resume", action="store_true", help="nerf: continue from the last checkpoint")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")

@@ -2,7 +2,8 @@
 
 Stage 1 fits density and colour to the scan's unmasked pixels (4096 rays per batch, Adam
 lr 1e-2, distortion loss, an occupancy grid for empty-space skipping, optional
-SO3xR3 camera refinement). Stage 2 freezes the geometry and distils the teacher
+SO3xR3 camera refinement for scans without depth; ``train_field`` registers a scan
+with depth before). Stage 2 freezes the geometry and distils the teacher
 into the feature head with one ray per feature cell (the intrinsics rescaled to
 the feature grid, never upsampled features; see ``fields.distill``). The field
 is bounded to the scan's box, so no scene contraction is needed.
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_optimizer, surface_samples
@@ -55,7 +57,11 @@ class NerfConfig:
     box_margin: float = 0.3  # m the NeRF box extends the given bounds in x, y (to hold the table around them)
     near_plane: float = NEAR_PLANE  # m; samples start this far from the camera (training and rendering)
     background: str = "random"  # colour behind the box while training: "random" per ray, or one "learned" colour
+    # Refine the camera poses: a scan with depth is registered first (data.registration, as for fusion) and
+    # trained on the registered poses; without depth the training poses get SO3xR3 corrections (``pose_lr``),
+    # trained with the field (which does not recover noisy poses yet: docs/fields.md).
     pose_refinement: bool = False
+    registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
     pose_lr: float = 6e-4
     samples_per_feature_ray: int = 2
     max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)

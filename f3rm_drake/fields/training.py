@@ -25,7 +25,8 @@ FIELD_KINDS = ("fusion", "nerf")
 #: Revision of each kind's training code, recorded in metrics.json; a field cached by an older revision is
 #: stale. fusion 2: every view is integrated into every TSDF block (1 integrated a view into the blocks near
 #: its own surface only, so space one view saw free but another view's blocks held stayed solid).
-TRAINING_REVISION = {"fusion": 2, "nerf": 1}
+#: nerf 2: with pose refinement a scan with depth is registered first (1 refined such a scan by SO3xR3).
+TRAINING_REVISION = {"fusion": 2, "nerf": 2}
 #: Every HOLDOUT_EVERY-th frame (0, 10, 20, ...) is held out for the metrics.
 HOLDOUT_EVERY = 10
 #: The field's box extends this far below the workspace so it holds the table top (z = 0).
@@ -285,7 +286,9 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: a ``FusionConfig``
     or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint.
     With pose refinement (either config's ``pose_refinement``) the refined poses go to the
-    metrics; a fusion field registers every view first and is evaluated at the registered poses.
+    metrics. On a scan with depth every view is registered first (``data.registration``; a nerf then trains
+    on the registered poses without its own SO3xR3 refinement) and the field is evaluated at the registered
+    poses; a nerf on a scan without depth refines its training poses by SO3xR3 while it trains.
     """
     scan_dir = Path(scan_dir)
     dataset = ScanDataset.load(scan_dir)
@@ -295,22 +298,26 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
     device = torch.device(device)
     t0 = time.perf_counter()
-    views = dataset  # the scan with the poses the field is built and evaluated with
+    if field == "fusion" and resume:
+        raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
+    cfg = effective_config(field, config)
+    # every view, the held-out ones too: they are evaluated at their registered poses
+    refined = register_views(dataset, box, cfg.registration, progress) \
+        if cfg.pose_refinement and dataset.has_depth else None
+    views = dataset.with_poses(refined) if refined else dataset  # the poses the field is built and evaluated with
     if field == "fusion":
-        if resume:
-            raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
-        cfg = config or FusionConfig()
-        # every view, the held-out ones too: they are evaluated at their registered poses
-        refined = register_views(dataset, box, cfg.registration, progress) if cfg.pose_refinement else None
-        views = dataset.with_poses(refined) if refined else dataset
         result: BoundedField = build_fusion_field(views, train, teacher_name, features, box, cfg, device,
                                                   steps, progress, seed)
-        result.refined_poses = refined
     else:
         from f3rm_drake.fields.nerf import train_nerf_field
 
-        result = train_nerf_field(dataset, train, teacher_name, features, box, config, device, steps, progress,
-                                  checkpoint_dir=Path(out) if out is not None else None, resume=resume, seed=seed)
+        # registered poses are not refined again (the photometric refinement is for scans without depth)
+        result = train_nerf_field(views, train, teacher_name, features, box,
+                                  dataclasses.replace(cfg, pose_refinement=False) if refined else cfg, device, steps,
+                                  progress, checkpoint_dir=Path(out) if out is not None else None, resume=resume,
+                                  seed=seed)
+    if refined:
+        result.refined_poses = refined
     build_s = time.perf_counter() - t0
     result.quantize_().eval()
     result.scan_path = str(scan_dir.resolve())
