@@ -71,6 +71,10 @@ class PlanningConfig:
     #: ... while the hand carries what it lifted (to the bin, to the rack): at ``speed`` a spoon held
     #: by its bowl left the hand on the way to the bin, at 0.25 it arrived (docs/evaluation.md).
     carry_speed: float = 0.25
+    #: A motion that starts in (or too near) contact, where the last one left the hand (an object that
+    #: slipped against the fingers, one left on the bin's rim), first lifts the gripper straight up by the
+    #: first of these heights (m) whose configuration is free; () plans only from a free start.
+    retreat_heights: tuple[float, ...] = (0.02, 0.05, 0.10)
     seed: int = 0
 
 
@@ -287,15 +291,30 @@ class ScenePlanner:
 
     # -- paths and timing -----------------------------------------------------
     def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray) -> list[np.ndarray] | None:
-        """Collision-free joint waypoints from ``q_start`` to ``q_goal`` (None if none found)."""
-        if not (self.is_free(q_start) and self.is_free(q_goal)):
+        """Collision-free joint waypoints from ``q_start`` to ``q_goal`` (None if none found). From a start
+        in contact the first move is the retreat straight up (``retreat``), the rest is collision-free."""
+        if not self.is_free(q_goal):
             return None
+        if not self.is_free(q_start):
+            q_out = self.retreat(q_start)
+            rest = None if q_out is None else self.plan_path(q_out, q_goal)
+            return None if rest is None else [q_start, *rest]
         if self.is_edge_free(q_start, q_goal):
             return [q_start, q_goal]
         path = rrt_connect(q_start, q_goal, self.lower, self.upper, self.is_free, self.is_edge_free,
                            self.rng, self.config.rrt_step, self.config.rrt_iterations)
         return None if path is None else shortcut(path, self.is_edge_free, self.rng,
                                                   self.config.shortcut_attempts)
+
+    def retreat(self, q_start: np.ndarray) -> np.ndarray | None:
+        """A free configuration with the gripper straight above where it is at ``q_start``, raised by the
+        first of ``retreat_heights`` that has one (a short Cartesian move), or None."""
+        X_WG = self.gripper_pose(q_start)
+        for height in self.config.retreat_heights:
+            q = self.solve_ik(lifted(X_WG, height), q_start, self.config.ik_max_step, collision_attempts=0)
+            if q is not None:
+                return q
+        return None
 
     def densify(self, path: list[np.ndarray], spacing: float) -> list[np.ndarray]:
         """Waypoints at most ``spacing`` (rad) apart along the piecewise-linear path."""

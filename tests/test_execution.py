@@ -160,6 +160,26 @@ def test_planned_path_keeps_clearance():
     assert np.allclose(traj.EvalDerivative(traj.end_time(), 1), 0.0, atol=1e-6)
 
 
+def test_a_motion_that_starts_in_contact_first_retreats_straight_up():
+    """Where the last motion left the hand in contact (an object slipped against it), the path first
+    lifts the gripper clear, then keeps the clearance; without retreat heights there is no path."""
+    config = PlanningConfig(seed=1)
+    planner = ScenePlanner(add_mug, None, config)
+    X_in = RigidTransform(gripper_pose([0, 0, -1], [0, 1, 0], MUG_AT + [0.0, 0.0, 0.03]))  # palm 3 cm in the mug
+    q_in = ScenePlanner(None, None, config).solve_ik(X_in, Q_HOME)
+    assert q_in is not None and not planner.is_free(q_in)  # the premise
+    q_goal = planner.solve_ik(RigidTransform(gripper_pose([0, 0, -1], [1, 0, 0], [0.4, -0.3, 0.2])), Q_HOME)
+    path = planner.plan_path(q_in, q_goal)
+    assert path is not None and np.allclose(path[0], q_in) and np.allclose(path[-1], q_goal)
+    start, out = (planner.gripper_pose(q).translation() for q in (q_in, path[1]))
+    np.testing.assert_allclose(out[:2], start[:2], atol=config.ik_position_tol + 1e-4)  # straight up
+    assert out[2] >= start[2] + config.retreat_heights[0] - config.ik_position_tol
+    assert all(planner.is_free(q) for q in path[1:])
+    assert all(planner.is_edge_free(a, b) for a, b in zip(path[1:-1], path[2:]))
+    stuck = ScenePlanner(add_mug, None, PlanningConfig(seed=1, retreat_heights=()))
+    assert stuck.plan_path(q_in, q_goal) is None
+
+
 def test_an_object_in_the_hand_keeps_the_clearance_too():
     """A carried mug is checked against the table: lowering the hand until the mug (not the
     hand) would go through the table is a collision only when the planner knows it is held."""
