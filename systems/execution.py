@@ -30,6 +30,7 @@ from f3rm_drake.systems.controllers import (
     ARM_DOFS,
     Q_HOME,
     BIN_CENTER,
+    BIN_SIZE,
     FINGER_BODIES,
     FINGER_OPEN,
     ObjectAdder,
@@ -55,6 +56,10 @@ TASK_EXCLUDED_PARTS = {"mug_lip": ("handle",)}
 PLACE_TASKS = ("cup_on_rack",)
 #: Heights (m) over the drop pose tried in turn when dropping an object into the bin.
 DROP_RAISES = (0.0, 0.05, 0.10)
+#: Where over the bin the held objects' centre of mass is let go, in turn at each height: the bin's centre,
+#: then the middles of its four quarters (what the bin already holds may pile up at the centre); (x, y)
+#: offsets from BIN_CENTER (m).
+DROP_OFFSETS = np.array([[0.0, 0.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]]) * 0.25 * BIN_SIZE[:2]
 #: Finger command when closing: a little past closed, so the hand squeezes.
 FINGER_SQUEEZE = -0.01
 
@@ -654,9 +659,9 @@ class Trial:
     def drop_poses(self, held: Sequence[str]) -> tuple[list[RigidTransform], np.ndarray]:
         """Where the hand may let go of ``held`` over the bin, in order, and an arm configuration to
         seed their IK (the current one with the first joint turned toward the bin). Each puts the
-        objects' centre of mass over the bin's centre at the height it is at now (lifted, above
-        the walls): first the hand as it is now turned about the robot's base (the first joint's
-        axis), so the arm just swings round; then pointing straight down."""
+        objects' centre of mass over one of ``DROP_OFFSETS`` (the bin's centre first) at the height it
+        is at now (lifted, above the walls): first the hand as it is now turned about the robot's base
+        (the first joint's axis), so the arm just swings round; then pointing straight down."""
         plant = self.station.plant
         p_WCm = plant.CalcCenterOfMassPositionInWorld(self.station.plant_context,
                                                       [self.station.objects[n] for n in held])
@@ -667,18 +672,18 @@ class Trial:
         R_turned = RotationMatrix.MakeZRotation(yaw) @ X_WG.rotation()
         opening = R_turned.col(1) if abs(R_turned.col(1)[2]) < 0.9 else R_turned.col(0)
         R_down = RotationMatrix(gripper_pose([0, 0, -1], opening, np.zeros(3))[:3, :3])
-        target = np.array([BIN_CENTER[0], BIN_CENTER[1], p_WCm[2]])
         q_seed = self.station.panda_positions()[:ARM_DOFS].copy()
         q_seed[0] += yaw
-        return [RigidTransform(R, target - R @ p_GCm) for R in (R_turned, R_down)], q_seed
+        targets = [np.array([*(BIN_CENTER[:2] + offset), p_WCm[2]]) for offset in DROP_OFFSETS]
+        return [RigidTransform(R, target - R @ p_GCm) for target in targets for R in (R_turned, R_down)], q_seed
 
     def drop_in_bin(self, held: Sequence[str]) -> str:
-        """Carries the held objects over the bin and lets go (language protocol): to the first of
-        ``drop_poses``, raised by the first of ``DROP_RAISES`` (what the bin already holds may be
-        in the way), with a plan; "ok" or why not."""
+        """Carries the held objects over the bin and lets go (language protocol): at the lowest of
+        ``DROP_RAISES`` over the first of ``drop_poses`` with a plan (what the bin already holds may
+        be in the way; a lower drop bounces less); "ok" or why not."""
         poses, q_seed = self.drop_poses(held)
-        for X_WG in poses:
-            for raise_by in DROP_RAISES:
+        for raise_by in DROP_RAISES:
+            for X_WG in poses:
                 reason = self.carry(lifted(X_WG, raise_by), held, above=0.0, q_hint=q_seed)
                 if reason == "ok":
                     return reason

@@ -110,6 +110,32 @@ def test_a_grasped_object_is_dropped_into_the_bin(mug_scene):
     assert object_in_bin(trial.object_poses()["mug_0"].translation())
 
 
+def test_a_drop_goes_beside_what_stands_at_the_bin_centre():
+    """A post stands at the bin's centre, higher than the held mug's bottom: the mug is let go over a
+    quarter of the bin at the height it was carried at (not raised over the post), and lands in it."""
+    from f3rm_drake.evaluation.harness import object_in_bin
+    from f3rm_drake.systems.controllers import BIN_CENTER
+    from f3rm_drake.systems.execution import DROP_RAISES, Trial
+
+    def add_mug_and_post(plant, parser):
+        post = plant.AddRigidBody("post", plant.AddModelInstance("post"), SpatialInertia.SolidBoxWithMass(
+            1.0, 0.04, 0.04, 0.2))
+        _add_box(plant, post, (0.04, 0.04, 0.2), (0.0, 0.0, 0.1), "post", [0.2, 0.2, 0.8, 1.0])
+        plant.WeldFrames(plant.world_frame(), post.body_frame(), RigidTransform(BIN_CENTER))
+        return add_mug(plant, parser)
+
+    trial = Trial(TrialScene(add_mug_and_post, _mug_ground_truth()), FAST)
+    outcome = trial.grasp([lip_grasp()], "mug_lip", "mug_0")
+    assert outcome.success, outcome
+    carried_z = trial.current_gripper_pose().translation()[2]
+    assert trial.drop_in_bin(outcome.held_objects) == "ok"
+    released_z = trial.current_gripper_pose().translation()[2] - FAST.retreat_distance  # backed off upwards
+    assert released_z < carried_z + 0.5 * DROP_RAISES[1], (released_z, carried_z)
+    trial.station.advance_to(trial.station.time() + 1.0)
+    p = trial.object_poses()["mug_0"].translation()
+    assert object_in_bin(p) and np.linalg.norm(p[:2] - BIN_CENTER[:2]) > 0.03, p
+
+
 def test_no_candidates_and_unreachable_poses_are_reported(mug_scene):
     assert execute_grasp(mug_scene, [], "mug_lip", config=FAST).reason == "no candidate"
     far = gripper_pose([0, 0, -1], [0, 1, 0], [1.6, 0.0, 0.1])  # beyond the Panda's reach
