@@ -308,7 +308,7 @@ class ScenePlanner:
 
     def retreat(self, q_start: np.ndarray) -> np.ndarray | None:
         """A free configuration with the gripper straight above where it is at ``q_start``, raised by the
-        first of ``retreat_heights`` that has one (a short Cartesian move), or None."""
+        first of ``retreat_heights`` that has one (within ``ik_max_step`` of the start: a short move), or None."""
         X_WG = self.gripper_pose(q_start)
         for height in self.config.retreat_heights:
             q = self.solve_ik(lifted(X_WG, height), q_start, self.config.ik_max_step, collision_attempts=0)
