@@ -346,3 +346,15 @@ def test_cli_lists_teachers_and_writes_oracle_features(scan, capsys):
     assert main(["features", "--data", str(scan), "--teacher", "sim-oracle", "--no-progress"]) == 0
     assert "PRIVILEGED" in capsys.readouterr().out
     assert load_features(scan, "sim-oracle").features.shape == (2, 6, 8, 384)
+
+
+@pytest.mark.parametrize("native_bf16, device, expected", [
+    (True, "cpu", "fp32,bf16"), (False, "cpu", "fp32"), (False, "cuda", "fp32,fp16")])
+def test_the_teacher_bench_times_the_dtype_teachers_compute_in(native_bf16, device, expected, monkeypatch):
+    from f3rm_drake.bench.teachers import default_dtypes
+    from f3rm_drake.teachers.teacher import resolve_compute_dtype
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: native_bf16)
+    assert default_dtypes(device) == expected
+    assert resolve_compute_dtype(device, None) == {"fp32": torch.float32, "bf16": torch.bfloat16,
+                                                   "fp16": torch.float16}[expected.split(",")[-1]]

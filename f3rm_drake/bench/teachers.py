@@ -3,6 +3,10 @@
 ``python -m f3rm_drake.bench teachers [--teachers clip-vit-b16,dino-vits8] [--dtypes fp32,bf16]
 [--images 4] [--batch-size 1] [--device cpu] [--threads N]``
 
+``--dtypes`` defaults to fp32 plus the dtype teachers autocast to on the device (bf16 on CPUs with
+native bf16, fp16 on CUDA). The img/s targets are for bf16 on a CPU with native bf16 (AMX); elsewhere
+bf16 is emulated (far slower than fp32), and the header says so.
+
 Each row times ``--images`` 1280x720 uint8 images after one warm-up batch,
 preprocessing included (resize, normalise, network, fp32 output); ``peak MiB``
 is the process RSS peak during the timed part (CPU) or the CUDA allocator's
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import platform
 import time
 
 import numpy as np
@@ -62,6 +67,26 @@ def gemm_tflops(dtype: str, device: str, n: int = 2048, repeats: int = 10) -> fl
     return 2 * n * n * 2 * n * repeats / (time.perf_counter() - t0) / 1e12
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def default_dtypes(device: str) -> str:
+    """fp32 and the dtype teachers autocast to on ``device`` (none more where that is fp32)."""
+    from f3rm_drake.teachers.teacher import resolve_compute_dtype
+
+    auto = {v: k for k, v in DTYPES.items()}[resolve_compute_dtype(device, None)]
+    return "fp32" if auto == "fp32" else f"fp32,{auto}"
+
+
 def count_gflop(teacher, batch: np.ndarray) -> float:
     """GFLOP of one ``teacher.encode`` per image of ``batch`` (matrix products + attention)."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -98,7 +123,8 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
         dt = time.perf_counter() - t0
     peak = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else mem.peak_mb
     ips = n_batches * batch_size / dt
-    target = TARGETS_BF16_CPU.get(name) if (dtype == "bf16" and device == "cpu") else None
+    native = dtype == "bf16" and device == "cpu" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    target = TARGETS_BF16_CPU.get(name) if native else None  # the targets are for native bf16
     return {"teacher": name, "dtype": dtype, "grid": f"{out.shape[2]}x{out.shape[1]}",
             "batch": batch_size, "images": n_batches * batch_size, "img/s": ips, "s/img": 1.0 / ips,
             "GFLOP/img": gflop, "TFLOPS": gflop * ips / 1e3,
@@ -125,7 +151,8 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m f3rm_drake.bench teachers", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--teachers", default=",".join(DEFAULT_TEACHERS))
-    p.add_argument("--dtypes", default="fp32,bf16", help="comma list of fp32, bf16, fp16")
+    p.add_argument("--dtypes", default=None,
+                   help="comma list of fp32, bf16, fp16 (default: fp32 and the device's autocast dtype)")
     p.add_argument("--images", type=int, default=4, help="timed images per row (fp32 rows use half)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -133,9 +160,15 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    args.dtypes = args.dtypes or default_dtypes(args.device)
     load = os.getloadavg()
+    native_bf16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()
     print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs", flush=True)
+    print(f"CPU {cpu_name()}, native bf16: {'yes' if native_bf16 else 'no'}", flush=True)
+    if args.device == "cpu" and "bf16" in args.dtypes.split(",") and not native_bf16:
+        print("note: this CPU has no native bf16 (AMX / AVX512-BF16): bf16 is emulated, slower than fp32, "
+              "and the bf16 targets do not apply; teachers use fp32 here", flush=True)
     gemm = {d: gemm_tflops(d, args.device) for d in args.dtypes.split(",")}
     print("dense GEMM rate: " + ", ".join(f"{d} {v:.2f} TFLOPS" for d, v in gemm.items()), flush=True)
     rows = []
