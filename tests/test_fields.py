@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
+import types
 
 import cv2
 import numpy as np
@@ -13,9 +15,10 @@ import torch
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields import load_field, train_field
 from f3rm_drake.fields.distill import DistillTerm, distill
-from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
-from f3rm_drake.fields.fusion import FusionConfig
-from f3rm_drake.fields.heads import FieldHead, HeadConfig
+from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig, resolve_hash_backend
+from f3rm_drake.fields.fusion import FusionConfig, FusionField
+from f3rm_drake.fields.heads import FieldHead, HeadConfig, color_head_config
+from f3rm_drake.fields.scene import save_field
 from f3rm_drake.fields.synthetic import FeatureFunction, render_view, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import split_frames
 from f3rm_drake.teachers.base import FeatureMaps
@@ -94,6 +97,63 @@ def test_hash_encoding_matches_reference_and_is_differentiable_in_points():
         xg = x0.clone().requires_grad_(True)
         ag = torch.autograd.grad(enc(xg).sum(), xg)[0][0, axis]
         assert abs(float(fd) - float(ag)) < 1e-2 * max(1.0, abs(float(ag)))
+
+
+class _FakeTcnnEncoding(torch.nn.Module):
+    """``tinycudann.Encoding``'s interface (flat ``params``, ``n_output_dims``), a linear map for its kernels."""
+
+    def __init__(self, n_input_dims, encoding_config, seed=1337, dtype=None) -> None:
+        super().__init__()
+        self.encoding_config, self.dtype = encoding_config, dtype
+        self.n_output_dims = encoding_config["n_levels"] * encoding_config["n_features_per_level"]
+        self.params = torch.nn.Parameter(torch.zeros(n_input_dims * self.n_output_dims))
+
+    def forward(self, x):
+        return x @ self.params.view(x.shape[1], -1)
+
+
+@pytest.fixture
+def fake_tcnn(monkeypatch):
+    module = types.ModuleType("tinycudann")
+    module.Encoding = _FakeTcnnEncoding
+    monkeypatch.setitem(sys.modules, "tinycudann", module)
+    return module
+
+
+def test_auto_hash_backend_is_tiny_cuda_nn_only_on_cuda_where_it_imports(fake_tcnn, monkeypatch):
+    assert resolve_hash_backend("auto", "cuda") == "tcnn"
+    assert resolve_hash_backend("auto", "cpu") == "torch"
+    assert resolve_hash_backend("torch", "cuda") == "torch"
+    with pytest.raises(ValueError, match="CUDA only"):
+        resolve_hash_backend("tcnn", "cpu")
+    monkeypatch.setitem(sys.modules, "tinycudann", None)  # not installed
+    assert resolve_hash_backend("auto", "cuda") == "torch"
+    with pytest.raises(ImportError, match="tiny-cuda-nn"):
+        resolve_hash_backend("tcnn", "cuda")
+    with pytest.raises(ValueError, match="backend"):
+        HashEncodingConfig(backend="cutlass")
+
+
+def test_a_tiny_cuda_nn_head_gets_the_configured_grid_and_its_scene_needs_cuda(fake_tcnn, tmp_path, monkeypatch):
+    config = HeadConfig()  # the paper's feature grid: 12 levels x 8, 2^19, 16..128
+    head = FieldHead(config.with_hash_backend("tcnn"), 5)
+    enc = head.grid.encoding
+    assert enc.encoding_config == {"otype": "HashGrid", "n_levels": 12, "n_features_per_level": 8,
+                                   "log2_hashmap_size": 19, "base_resolution": 16,
+                                   "per_level_scale": pytest.approx(8 ** (1 / 11))}
+    assert enc.dtype == torch.float32 and head.grid.output_dim == 96
+    assert 0 < float(enc.params.detach().abs().max()) <= 1e-4  # initialised as the torch grid
+    assert float(HashEncoding(config.hash_grid).resolutions[-1]) == 128  # the same levels in both backends
+    head(torch.rand(7, 3)).sum().backward()
+    assert enc.params.grad.abs().sum() > 0
+    field = FusionField("rgb", 4, [[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]], (4, 4, 4), 0.016, 2000.0, 0.0015,
+                        color_head_config().with_hash_backend("tcnn"), None)
+    save_field(field, tmp_path / "scene")
+    with pytest.raises(ValueError, match="tiny-cuda-nn.*device='cuda'"):
+        load_field(tmp_path / "scene", "cpu")
+    monkeypatch.setitem(sys.modules, "tinycudann", None)
+    with pytest.raises(ImportError, match="tinycudann"):
+        load_field(tmp_path / "scene", "cuda")
 
 
 class _TwoHeads(torch.nn.Module):

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="refine the camera poses (a scan with depth: register the depth views by ICP and a "
                              "pose graph first; nerf without depth: SO3xR3 during training)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    parser.add_argument("--hash-backend", default="auto", choices=["auto", "torch", "tcnn"],
+                        help="hash grid implementation: tiny-cuda-nn (tcnn, CUDA only) or pure PyTorch; auto: tcnn "
+                             "on CUDA when tinycudann imports")
     parser.add_argument("--resume", action="store_true", help="nerf: continue from the last checkpoint")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
@@ -36,11 +39,14 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from f3rm_drake.fields import train_field
+    from f3rm_drake.fields.encodings import resolve_hash_backend
     from f3rm_drake.fields.fusion import FusionConfig
     from f3rm_drake.fields.heads import frequency_feature_head
     from f3rm_drake.fields.nerf import NerfConfig
 
-    config = (FusionConfig if args.field == "fusion" else NerfConfig)(pose_refinement=args.pose_refinement)
+    resolve_hash_backend(args.hash_backend, args.device)  # an unusable backend fails before any work
+    config = (FusionConfig if args.field == "fusion" else NerfConfig)(pose_refinement=args.pose_refinement,
+                                                                      hash_backend=args.hash_backend)
     if args.feature_encoding == "frequency":
         config = dataclasses.replace(config, feature_head=frequency_feature_head())
     if args.feature_steps is not None:

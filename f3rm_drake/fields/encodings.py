@@ -3,9 +3,13 @@
 - :class:`HashEncoding`: the Instant-NGP multi-resolution hash encoding
   (trilinear interpolation of per-level feature tables; a level whose grid fits
   its table is indexed densely, larger levels through the spatial hash).
+- :class:`TcnnHashEncoding`: the same grid (levels, features, table size, resolutions) through
+  tiny-cuda-nn's fused CUDA kernels, where ``tinycudann`` is importable (``backend="tcnn"``;
+  ``resolve_hash_backend("auto", device)`` picks it on CUDA). It keeps tiny-cuda-nn's own vertex
+  layout and hash, so its weights do not load into :class:`HashEncoding` or back.
 - :class:`FrequencyEncoding`: NeRF positional encoding sin/cos(2^k pi x).
 
-Both take points normalised to the unit cube [0, 1]^3, shape (N, 3).
+All take points normalised to the unit cube [0, 1]^3, shape (N, 3).
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ import torch
 #: Instant-NGP's spatial-hash primes (the first is 1 for memory coherence).
 _PRIMES = (1, 2654435761, 805459861)
 
+#: Implementations of the hash grid: "torch" (:class:`HashEncoding`), "tcnn" (:class:`TcnnHashEncoding`).
+HASH_BACKENDS = ("torch", "tcnn")
+
 
 @dataclasses.dataclass
 class HashEncodingConfig:
@@ -30,6 +37,16 @@ class HashEncodingConfig:
     min_resolution: int = 16
     max_resolution: int = 128
     init_scale: float = 1e-4
+    backend: str = "torch"  # one of HASH_BACKENDS ("tcnn": tiny-cuda-nn, CUDA only)
+
+    def __post_init__(self) -> None:
+        if self.backend not in HASH_BACKENDS:
+            raise ValueError(f"hash grid backend must be one of {HASH_BACKENDS}, not {self.backend!r}")
+
+    @property
+    def growth(self) -> float:
+        """Resolution factor between consecutive levels."""
+        return math.exp(math.log(self.max_resolution / self.min_resolution) / max(self.num_levels - 1, 1))
 
 
 class _GatherRows(torch.autograd.Function):
@@ -56,7 +73,7 @@ class HashEncoding(torch.nn.Module):
         self.config = cfg = config or HashEncodingConfig()
         if cfg.num_levels < 1 or cfg.min_resolution < 1 or cfg.max_resolution < cfg.min_resolution:
             raise ValueError(f"invalid hash encoding config {cfg}")
-        growth = math.exp(math.log(cfg.max_resolution / cfg.min_resolution) / max(cfg.num_levels - 1, 1))
+        growth = cfg.growth
         table = 2 ** cfg.log2_table_size
         resolutions, sizes, dense = [], [], []
         for level in range(cfg.num_levels):
@@ -118,6 +135,66 @@ class HashEncoding(torch.nn.Module):
             return self.replay(self, x)
         idx, w = self.corners(x)
         return interpolate(self.table, idx, w)
+
+
+def _import_tcnn():
+    try:
+        import tinycudann
+    except Exception as e:  # ImportError, or its CUDA libraries failing to load
+        raise ImportError(f"the 'tcnn' hash grid backend needs tiny-cuda-nn's PyTorch bindings (`import tinycudann` "
+                          f"failed: {e}); install them on a CUDA machine (pip install "
+                          f"git+https://github.com/NVlabs/tiny-cuda-nn/#subdirectory=bindings/torch) or use the "
+                          f"'torch' backend") from e
+    return tinycudann
+
+
+def resolve_hash_backend(backend: str, device: str | torch.device) -> str:
+    """The hash grid implementation to train with: ``"auto"`` is tiny-cuda-nn on CUDA where ``tinycudann``
+    imports, else torch; ``"tcnn"`` is checked to be usable on ``device``."""
+    cuda = torch.device(device).type == "cuda"
+    if backend == "auto":
+        if not cuda:
+            return "torch"
+        try:
+            _import_tcnn()
+        except ImportError:
+            return "torch"
+        return "tcnn"
+    if backend not in HASH_BACKENDS:
+        raise ValueError(f"hash grid backend must be 'auto' or one of {HASH_BACKENDS}, not {backend!r}")
+    if backend == "tcnn":
+        if not cuda:
+            raise ValueError(f"the 'tcnn' hash grid backend runs on CUDA only, not on {device!r}")
+        _import_tcnn()
+    return backend
+
+
+class TcnnHashEncoding(torch.nn.Module):
+    """(N, 3) points in [0, 1]^3 -> (N, num_levels * features_per_level) through tiny-cuda-nn's HashGrid
+    (fp32 parameters, initialised uniform in +-``init_scale`` as :class:`HashEncoding`)."""
+
+    def __init__(self, config: HashEncodingConfig) -> None:
+        super().__init__()
+        tcnn = _import_tcnn()
+        self.config = cfg = config
+        self.encoding = tcnn.Encoding(3, {
+            "otype": "HashGrid", "n_levels": cfg.num_levels, "n_features_per_level": cfg.features_per_level,
+            "log2_hashmap_size": cfg.log2_table_size, "base_resolution": cfg.min_resolution,
+            "per_level_scale": cfg.growth}, dtype=torch.float32)
+        with torch.no_grad():
+            self.encoding.params.uniform_(-cfg.init_scale, cfg.init_scale)
+
+    @property
+    def output_dim(self) -> int:
+        return self.config.num_levels * self.config.features_per_level
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.encoding(x.clamp(0.0, 1.0).contiguous()).float()
+
+
+def hash_encoding(config: HashEncodingConfig) -> HashEncoding | TcnnHashEncoding:
+    """The hash grid of ``config`` in its backend's implementation."""
+    return TcnnHashEncoding(config) if config.backend == "tcnn" else HashEncoding(config)
 
 
 def interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

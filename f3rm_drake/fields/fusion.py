@@ -49,6 +49,7 @@ class FusionConfig:
     # scans whose poses are off by more than a voxel (calibration error). The refined poses go to metrics.json.
     pose_refinement: bool = False
     registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
+    hash_backend: str = "auto"  # heads' hash grids: "auto" (tiny-cuda-nn on CUDA if importable), "torch", "tcnn"
 
 
 def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, voxel: float,

@@ -6,7 +6,7 @@ import dataclasses
 
 import torch
 
-from f3rm_drake.fields.encodings import FrequencyEncoding, HashEncoding, HashEncodingConfig
+from f3rm_drake.fields.encodings import FrequencyEncoding, HashEncodingConfig, hash_encoding
 
 
 @dataclasses.dataclass
@@ -26,6 +26,12 @@ class HeadConfig:
         d = dict(d)
         grid = d.pop("hash_grid", None)
         return cls(hash_grid=HashEncodingConfig(**grid) if grid is not None else None, **d)
+
+    def with_hash_backend(self, backend: str) -> "HeadConfig":
+        """This head with its hash grid (if any) in ``backend`` (see ``encodings.HASH_BACKENDS``)."""
+        if self.hash_grid is None:
+            return self
+        return dataclasses.replace(self, hash_grid=dataclasses.replace(self.hash_grid, backend=backend))
 
 
 def color_head_config() -> HeadConfig:
@@ -58,7 +64,7 @@ class FieldHead(torch.nn.Module):
             raise ValueError("a field head needs a hash grid or a frequency encoding")
         self.config = config
         self.out_dim = out_dim
-        self.grid = HashEncoding(config.hash_grid) if config.hash_grid is not None else None
+        self.grid = hash_encoding(config.hash_grid) if config.hash_grid is not None else None
         self.freq = FrequencyEncoding(config.num_frequencies) if config.num_frequencies > 0 else None
         in_dim = (self.grid.output_dim if self.grid else 0) + (self.freq.output_dim if self.freq else 0)
         self.mlp = mlp(in_dim, config.hidden_dim, config.num_layers, out_dim)

@@ -24,7 +24,7 @@ from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_optimizer, surface_samples
-from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig
+from f3rm_drake.fields.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
 from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
 from f3rm_drake.fields.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
 from f3rm_drake.io import atomic_write_bytes
@@ -66,6 +66,7 @@ class NerfConfig:
     samples_per_feature_ray: int = 2
     max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)
     checkpoint_every: int = 500
+    hash_backend: str = "auto"  # hash grids: "auto" (tiny-cuda-nn on CUDA if importable, else torch), "torch", "tcnn"
 
     def __post_init__(self) -> None:
         if self.background not in ("random", "learned"):
@@ -120,7 +121,7 @@ class NerfField(BoundedField):
         self.config_args = {"density_grid": dataclasses.asdict(density_grid), "geo_feature_dim": geo_feature_dim,
                             "hidden_dim": hidden_dim, "render_step": render_step, "occupancy_resolution": res,
                             "density_scale": float(density_scale), "near_plane": self.near_plane}
-        self.grid = HashEncoding(density_grid)
+        self.grid = hash_encoding(density_grid)
         self.geo_mlp = mlp(self.grid.output_dim, hidden_dim, 1, 1 + geo_feature_dim)
         self.color_mlp = mlp(geo_feature_dim, hidden_dim, 2, 3)
         self.background = torch.nn.Parameter(torch.zeros(3))  # colour of rays that leave the box
@@ -243,10 +244,11 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     step_size = float(np.linalg.norm(np.ptp(np.asarray(bounds, dtype=float), 0))) / cfg.render_samples
     feature_dim = features.feature_dim if features is not None else \
         {"density": 1, "rgb": 4, "intermediate": cfg.hidden_dim}[teacher]
-    field = NerfField(teacher, feature_dim, bounds_t, cfg.density_grid, cfg.geo_feature_dim, cfg.hidden_dim,
-                      step_size, cfg.occupancy_resolution,
-                      cfg.feature_head if features is not None else None, cfg.density_scale,
-                      cfg.near_plane).to(device)
+    backend = resolve_hash_backend(cfg.hash_backend, device)
+    field = NerfField(teacher, feature_dim, bounds_t, dataclasses.replace(cfg.density_grid, backend=backend),
+                      cfg.geo_feature_dim, cfg.hidden_dim, step_size, cfg.occupancy_resolution,
+                      cfg.feature_head.with_hash_backend(backend) if features is not None else None,
+                      cfg.density_scale, cfg.near_plane).to(device)
     # RGB supervision at most max_image_width wide (intrinsics rescaled, images area-resampled)
     intr = dataset.intrinsics
     scale = min(1.0, cfg.max_image_width / intr.width)

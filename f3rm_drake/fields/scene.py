@@ -22,6 +22,7 @@ from typing import Any
 import torch
 
 from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.fields.encodings import TcnnHashEncoding
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 
 FORMAT = "f3rm-drake-field"
@@ -93,6 +94,10 @@ def load_field(scene_dir: str | os.PathLike, device: str | torch.device = "cpu")
         raise ValueError(f"{wpath} does not match {CONFIG} (size {len(data)} bytes, expected "
                          f"{cfg['weights']['bytes']}): the scene directory is truncated or mixed up; retrain it")
     field = classes[cfg["kind"]].from_config(cfg["field"])
+    if torch.device(device).type != "cuda" and any(isinstance(m, TcnnHashEncoding) for m in field.modules()):
+        raise ValueError(f"{scene_dir}: the field's hash grids were trained with tiny-cuda-nn, which runs on CUDA "
+                         f"only; load it with device='cuda' (or retrain with hash_backend='torch' to use it on "
+                         f"{device})")
     if field.teacher != cfg["teacher"] or field.feature_dim != cfg["feature_dim"]:
         raise ValueError(f"{scene_dir}: field arguments disagree with teacher {cfg['teacher']!r} / "
                          f"feature_dim {cfg['feature_dim']}")

@@ -15,6 +15,7 @@ from f3rm_drake.data.registration import register_views, rigid_fit
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
+from f3rm_drake.fields.encodings import resolve_hash_backend
 from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
 from f3rm_drake.fields.rendering import image_pixels
 from f3rm_drake.fields.scene import load_metrics
@@ -102,9 +103,10 @@ def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, fe
     feature_dim = features.feature_dim if features is not None else _baseline_dim(teacher, cfg.color_head.hidden_dim)
     with torch.random.fork_rng(devices=[]):  # the heads' initial weights from ``seed``; the caller's RNG untouched
         torch.manual_seed(seed)
+        backend = resolve_hash_backend(cfg.hash_backend, device)
         field = FusionField(teacher, feature_dim, grid_bounds, sdf.shape, cfg.trunc_voxels * cfg.voxel_size,
-                            cfg.sigma_max, cfg.surface_width, cfg.color_head,
-                            cfg.feature_head if features is not None else None).to(device)
+                            cfg.sigma_max, cfg.surface_width, cfg.color_head.with_hash_backend(backend),
+                            cfg.feature_head.with_hash_backend(backend) if features is not None else None).to(device)
     field.set_sdf(torch.from_numpy(sdf).to(device))
     rng = np.random.default_rng(seed)
     pts, rgb_rays = depth_guided_samples(field, pixel_rays(dataset, frames, cfg.color_rays_per_view, rng, True),
