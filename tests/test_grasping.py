@@ -366,6 +366,35 @@ def test_feature_cache_matches_exact_field_costs(handle_task):
     np.testing.assert_allclose(cached.numpy(), exact.numpy(), atol=0.03)
 
 
+class _TrainableField:
+    """A field with a trainable parameter (as a loaded scene's hash grids are)."""
+
+    def __init__(self, field) -> None:
+        self.field, self.scale = field, torch.nn.Parameter(torch.ones(()))
+
+    def __getattr__(self, name):
+        return getattr(self.field, name)
+
+    def density_and_feature(self, x):
+        sigma, f = self.field.density_and_feature(x)
+        return sigma * self.scale, f * self.scale
+
+
+def test_pose_optimisation_without_the_cache_leaves_the_fields_parameters_alone(handle_task):
+    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
+
+    field = _TrainableField(mug_field(TEST_POSE))
+    pipe = _Pipeline(field, InferenceConfig(**FAST, feature_cache=False))
+    X = TEST_POSE @ mug_handle_grasp()
+    t = (torch.as_tensor(X[:3, 3], dtype=torch.float32)[None] + torch.tensor([[0.004, -0.003, 0.002]])).requires_grad_()
+    omega = torch.zeros_like(t, requires_grad=True)
+    R = torch.as_tensor(X[:3, :3], dtype=torch.float32)[None]
+    Z = torch.as_tensor(handle_task.embedding(0.0075))
+    pipe.evaluate(t, R, omega, torch.as_tensor(handle_task.query_points), _pose_cost(Z, None), backward=True)
+    assert t.grad.abs().sum() > 0 and omega.grad.abs().sum() > 0
+    assert field.scale.grad is None  # no gradient of the field's weights computed or kept
+
+
 def test_retrieval_with_the_sim_oracle_text_encoder(body_task):
     from f3rm_drake.teachers import get_text_encoder
 

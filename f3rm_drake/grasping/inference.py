@@ -285,8 +285,8 @@ class _Pipeline:
                 x = query_points @ R.transpose(1, 2) + t[i:i + per_chunk, None]
                 fa, res = self.sample(x.reshape(-1, 3))
                 c = cost_fn(fa.reshape(len(R), len(query_points), -1), res.reshape(len(R), -1))
-                if backward:
-                    c.sum().backward()
+                if backward:  # the poses' gradients only, never the field's parameters
+                    c.sum().backward(inputs=[p for p in (t, omega) if p.requires_grad])
             costs.append(c.detach())
         return torch.cat(costs)
 

@@ -29,7 +29,7 @@ def trilinear_corners(x: torch.Tensor, origin: torch.Tensor, spacing: torch.Tens
     w1 = u - i0
     strides = torch.stack([shape[1] * shape[2], shape[2], torch.ones_like(shape[2])])
     bits = torch.tensor([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], device=x.device)
-    idx = (i0 * strides).sum(-1, keepdim=True) + bits @ strides
+    idx = (i0 * strides).sum(-1, keepdim=True) + (bits * strides).sum(-1)  # no integer matmul on CUDA
     w = torch.stack([1 - w1, w1], -1) * inside[..., None]  # (N, 3, 2)
     w = (w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]).reshape(-1, 8)
     return idx, w
