@@ -116,7 +116,7 @@ def learn_field(scan_dir: str | Path, config: PipelineConfig, times: StageTimes)
 
         field_config = FusionConfig(**config.fusion)
     if (field_dir / "config.json").is_file() and trained_with(
-            field_dir, effective_config(config.field, field_config, config.field_steps)):
+            field_dir, effective_config(config.field, field_config, config.field_steps), config.device):
         return load_field(field_dir, device=config.device)
     if get_spec(config.teacher).kind != "field":
         with times.timer("teacher"):

@@ -96,6 +96,12 @@ def test_a_cached_field_is_stale_unless_trained_with_these_settings_and_revision
     assert trained_with(tmp_path, FusionConfig())
     assert not trained_with(tmp_path, FusionConfig(pose_refinement=True))
     assert not trained_with(tmp_path, FusionConfig(steps=201))
+    metrics["hash_backend"] = "tcnn"  # trained on a GPU with tiny-cuda-nn grids, which a CPU cannot load
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert not trained_with(tmp_path, FusionConfig(), "cpu")
+    metrics["hash_backend"] = "torch"
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert trained_with(tmp_path, FusionConfig(), "cpu")
     del metrics["revision"]  # trained before the TSDF integration was mended (training revision 1)
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert not trained_with(tmp_path, FusionConfig())

@@ -181,8 +181,8 @@ class TcnnHashEncoding(torch.nn.Module):
             "otype": "HashGrid", "n_levels": cfg.num_levels, "n_features_per_level": cfg.features_per_level,
             "log2_hashmap_size": cfg.log2_table_size, "base_resolution": cfg.min_resolution,
             "per_level_scale": cfg.growth}, dtype=torch.float32)
-        with torch.no_grad():
-            self.encoding.params.uniform_(-cfg.init_scale, cfg.init_scale)
+        with torch.no_grad():  # drawn on the CPU, so that its seed decides them
+            self.encoding.params.copy_((torch.rand(self.encoding.params.shape) * 2 - 1) * cfg.init_scale)
 
     @property
     def output_dim(self) -> int:

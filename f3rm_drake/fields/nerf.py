@@ -287,7 +287,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         start = int(state["step"])
     gen = torch.Generator().manual_seed(seed)
     if resume and "rng" in state:  # the random stream as it was: a resumed run equals an uninterrupted one
-        gen.set_state(state["rng"])
+        gen.set_state(state["rng"].cpu())  # map_location moved it with the rest
     bar = tqdm(range(start, steps), desc="nerf rgb", disable=not progress, initial=start, total=steps)
     for step in bar:
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:

@@ -102,7 +102,7 @@ def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, fe
                                       progress)
     feature_dim = features.feature_dim if features is not None else _baseline_dim(teacher, cfg.color_head.hidden_dim)
     with torch.random.fork_rng(devices=[]):  # the heads' initial weights from ``seed``; the caller's RNG untouched
-        torch.manual_seed(seed)
+        torch.default_generator.manual_seed(seed)  # the CPU one (the heads are built on the CPU)
         backend = resolve_hash_backend(cfg.hash_backend, device)
         field = FusionField(teacher, feature_dim, grid_bounds, sdf.shape, cfg.trunc_voxels * cfg.voxel_size,
                             cfg.sigma_max, cfg.surface_width, cfg.color_head.with_hash_backend(backend),
@@ -254,13 +254,16 @@ def effective_config(field: str, config: Any = None, steps: int | None = None) -
     return dataclasses.replace(config, steps=steps) if steps is not None else config
 
 
-def trained_with(scene_dir: str | Path, config: Any) -> bool:
-    """Whether the scene directory's ``metrics.json`` records exactly these settings and its kind's current
-    ``TRAINING_REVISION`` (a cached field trained otherwise is stale). A setting added after the field was
-    trained counts as its default (new settings default to the behaviour before them)."""
+def trained_with(scene_dir: str | Path, config: Any, device: str | torch.device = "cpu") -> bool:
+    """Whether the scene directory's ``metrics.json`` records exactly these settings, its kind's current
+    ``TRAINING_REVISION`` and the hash grid backend the settings pick on ``device`` (a cached field trained
+    otherwise is stale). A setting added after the field was trained counts as its default (new settings
+    default to the behaviour before them; fields without a recorded backend have PyTorch grids)."""
     metrics = load_metrics(scene_dir) or {}
     recorded = metrics.get("config")
     if not isinstance(recorded, dict) or metrics.get("revision", 1) != TRAINING_REVISION.get(metrics.get("field")):
+        return False
+    if metrics.get("hash_backend", "torch") != resolve_hash_backend(config.hash_backend, device):
         return False
     as_json = lambda c: json.loads(json.dumps(dataclasses.asdict(c)))  # noqa: E731 (tuples as lists)
     return _with_defaults(recorded, as_json(type(config)())) == as_json(config)
@@ -326,7 +329,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
                                "revision": TRAINING_REVISION[field],
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
-                               "device": str(device)}
+                               "device": str(device), "hash_backend": resolve_hash_backend(cfg.hash_backend, device)}
     metrics["config"] = dataclasses.asdict(effective_config(field, config, steps))
     if result.refined_poses:
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)

@@ -36,8 +36,8 @@ def load_open_clip(arch: str, weights: Weights, device: str = "cpu") -> torch.nn
     import open_clip
 
     if weights.source == "random":
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
+        with torch.random.fork_rng(devices=[]):  # built on the CPU: only its generator is seeded (and restored)
+            torch.default_generator.manual_seed(0)
             model = open_clip.create_model(arch, pretrained=None, force_quick_gelu=True)
     else:
         model = open_clip.create_model(arch, pretrained=None, force_quick_gelu=True)

@@ -28,8 +28,8 @@ def load_timm_vit(arch: str, weights: Weights, device: str = "cpu") -> torch.nn.
     import timm
 
     if weights.source == "random":
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
+        with torch.random.fork_rng(devices=[]):  # built on the CPU: only its generator is seeded (and restored)
+            torch.default_generator.manual_seed(0)
             model = timm.create_model(arch, pretrained=False, num_classes=0)
     else:
         try:
