@@ -17,11 +17,15 @@ def peak_rss_mb() -> float:
 
 
 class PeakMemory:
-    """Samples RSS in a thread to measure the peak of one block (MiB)."""
+    """Samples RSS in a thread to measure the peak of one block (MiB); on a CUDA ``device`` also the
+    allocator's peak of GPU memory (``peak_gpu_mb``, else None)."""
 
-    def __init__(self, interval: float = 0.02) -> None:
+    def __init__(self, device: str | None = None, interval: float = 0.02) -> None:
         self.interval = interval
         self.peak_mb = 0.0
+        self.peak_gpu_mb: float | None = None
+        self._cuda = device is not None and str(device).startswith("cuda")
+        self._device = device
         self._stop = threading.Event()
 
     def _run(self) -> None:
@@ -31,11 +35,21 @@ class PeakMemory:
             time.sleep(self.interval)
 
     def __enter__(self) -> "PeakMemory":
+        if self._cuda:
+            import torch
+
+            torch.cuda.synchronize(self._device)
+            torch.cuda.reset_peak_memory_stats(self._device)
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
         return self
 
     def __exit__(self, *exc) -> None:
+        if self._cuda:
+            import torch
+
+            torch.cuda.synchronize(self._device)
+            self.peak_gpu_mb = torch.cuda.max_memory_allocated(self._device) / 2**20
         self._stop.set()
         self._thread.join()
 

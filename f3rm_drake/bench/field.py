@@ -175,7 +175,7 @@ def main(argv: list[str]) -> int:
 
     for name, head in (("fusion (hash grid)", None), ("fusion (frequency only)", frequency_feature_head())):
         cfg = FusionConfig() if head is None else dataclasses.replace(FusionConfig(), feature_head=head)
-        with PeakMemory() as mem:
+        with PeakMemory(args.device) as mem:
             t0 = time.perf_counter()
             field = build_fusion_field(dataset, train, features.teacher, features, bounds, cfg, args.device,
                                        args.fusion_steps, progress=True)
@@ -183,7 +183,9 @@ def main(argv: list[str]) -> int:
         field.quantize_().eval()
         t0 = time.perf_counter()
         m = evaluate_field(field, dataset, held, features)
-        rows.append({"field": name, "build_s": build, "peak_rss_mb": mem.peak_mb, "psnr_db": m.get("psnr"),
+        rows.append({"field": name, "build_s": build, "peak_rss_mb": mem.peak_mb,
+                     **({"peak_gpu_mb": mem.peak_gpu_mb} if mem.peak_gpu_mb is not None else {}),
+                     "psnr_db": m.get("psnr"),
                      "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
                      "feat_cos_objects": m.get("feature_cosine_object_mean"),
                      "feat_cos_boundary": _boundary_cosine(field, dataset, held, features),

@@ -82,10 +82,12 @@ def main(argv: list[str]) -> int:
     for name, fn in runs:
         fn()  # warm-up (allocator, hand voxels, kernels)
         cpu0 = time.process_time()
-        with PeakMemory() as mem:
+        with PeakMemory(args.device) as mem:
             result = fn()
         row = {"mode": name, **{k: result.timings.get(k, 0.0) for k in STAGES},
                "cpu_s": time.process_time() - cpu0, "peak_MiB": mem.peak_mb}
+        if mem.peak_gpu_mb is not None:
+            row["peak_gpu_MiB"] = mem.peak_gpu_mb
         if result.grasps:
             X = result.grasps[0]["X_WG"]
             X_true = min(handle_grasps, key=lambda G: np.linalg.norm(G[:3, 3] - X[:3, 3]))

@@ -4,11 +4,11 @@ all evaluated at the TRUE held-out poses.
 
 ``python -m f3rm_drake.bench registration [--scan DIR] [--task mug_handle --seed 100 --views 50
 --width 640 --height 360 --pose-noise 1.0 0.01 --noise-seed 0] [--teacher sim-oracle]
-[--field fusion|nerf --nerf-steps 300 --nerf-feature-steps 300]``. ``--scan``
+[--field fusion|nerf --nerf-steps 300 --nerf-feature-steps 300] [--device cuda]``. ``--scan``
 must hold its true poses (``ground_truth.json["cameras"]["true_X_WC"]``, as written by
 ``f3rm-drake scan --pose-noise``); without it a generated scene is scanned with that noise.
-``--field nerf`` trains ``nerf.cpu_config`` at the scan's width (use ``--width 320 --height 180``
-on a CPU) and adds a fourth field: the written poses with the nerf's own SO3xR3 refinement.
+``--field nerf`` trains ``nerf.cpu_config`` (on another device the paper's ``NerfConfig``) at the
+scan's width (use ``--width 320 --height 180`` on a CPU) and adds a fourth field: the written poses with the nerf's own SO3xR3 refinement.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--field", choices=("fusion", "nerf"), default="fusion", help="the field built on each set of poses")
     p.add_argument("--nerf-steps", type=int, default=300, help="nerf: RGB steps")
     p.add_argument("--nerf-feature-steps", type=int, default=300, help="nerf: feature distillation steps")
+    p.add_argument("--device", default="cpu", help="torch device of the teacher and the fields")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         scan = args.scan or _scan(args, Path(tmp))
@@ -64,7 +65,7 @@ def main(argv: list[str]) -> int:
         if args.teacher not in BASELINE_TEACHERS:
             from f3rm_drake.teachers import extract_features
 
-            features = extract_features(scan, args.teacher, progress=True)
+            features = extract_features(scan, args.teacher, progress=True, device=args.device)
         box = field_bounds(dataset)
         train, held = split_frames(len(dataset))
         t0 = time.perf_counter()
@@ -77,18 +78,19 @@ def main(argv: list[str]) -> int:
         builds = [("written (noisy)", dataset, False), ("registered", dataset.with_poses(registered), False),
                   ("true", truth, False)]
         if args.field == "nerf":
-            from f3rm_drake.fields.nerf import cpu_config, train_nerf_field
+            from f3rm_drake.fields.nerf import NerfConfig, cpu_config, train_nerf_field
 
             builds.insert(1, ("written + SO3xR3", dataset, True))
         rows = []
         for name, views, so3 in builds:
             t0 = time.perf_counter()
             if args.field == "fusion":
-                field = build_fusion_field(views, train, teacher, features, box, progress=False)
-            else:
-                cfg = cpu_config(dataset.intrinsics.width, feature_steps=args.nerf_feature_steps, pose_refinement=so3)
-                field = train_nerf_field(views, train, teacher, features, box, cfg, steps=args.nerf_steps,
-                                         progress=True)
+                field = build_fusion_field(views, train, teacher, features, box, device=args.device, progress=False)
+            else:  # the CPU's reduced nerf, or the paper's at this scan's width
+                make = cpu_config if args.device == "cpu" else lambda w, **kw: NerfConfig(max_image_width=w, **kw)
+                cfg = make(dataset.intrinsics.width, feature_steps=args.nerf_feature_steps, pose_refinement=so3)
+                field = train_nerf_field(views, train, teacher, features, box, cfg, args.device,
+                                         steps=args.nerf_steps, progress=True)
             build_s = time.perf_counter() - t0
             m = evaluate_field(field.quantize_().eval(), truth, held, features)
             row = {"poses": name, "field_build_s": build_s, "psnr_db": m.get("psnr"),

@@ -26,6 +26,7 @@ def _parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--modes", nargs="+", default=["kinematic", "dynamic"], choices=["kinematic", "dynamic"])
     p.add_argument("--task", default="mug_handle")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="ignored: scans render with VTK (accepted for `bench all`)")
     p.add_argument("--one", nargs=4, metavar=("SCENE", "MODE", "SIZE", "OUT"), help=argparse.SUPPRESS)
     return p.parse_args(argv)
 

@@ -1,7 +1,7 @@
 """Time per trial by stage and success rates, at the default (CPU) sizes.
 
 ``python -m f3rm_drake.bench trial [--teachers sim-oracle,density,rgb,intermediate]
-[--scenes 1] [--tasks mug_lip,...] [--language-scenes 1] [--out DIR] [--workers N]``
+[--scenes 1] [--tasks mug_lip,...] [--language-scenes 1] [--out DIR] [--workers N] [--device cpu]``
 
 Runs a (reduced) few-shot sweep per teacher and a language sweep for the
 teachers with text, through the evaluation harness (so a rerun with the same
@@ -37,6 +37,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--language-scenes", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None, help="evaluation directory (default: a temp dir)")
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="torch device of teachers, fields and inference")
     parser.add_argument("--ground-truth", action="store_true",
                         help="execute the test scenes' ground-truth poses (no scan, field or inference)")
     parser.add_argument("--first-scene", type=int, default=0,
@@ -55,7 +56,7 @@ def main(argv: list[str]) -> int:
     tasks = tuple(args.tasks.split(",")) if args.tasks else TASK_FAMILIES
     teachers = args.teachers.split(",")
     for teacher in teachers:
-        config = PipelineConfig(teacher=teacher)
+        config = PipelineConfig(teacher=teacher, device=args.device)
         run_sweep(fewshot_trials(teacher, args.scenes, tasks), out, config, workers=args.workers)
         if get_spec(teacher).has_text and args.language_scenes:
             run_sweep(language_sessions(teacher, args.language_scenes), out, config, workers=args.workers)

@@ -204,6 +204,8 @@ class _Pipeline:
         self._t = time.perf_counter()
 
     def lap(self, stage: str) -> None:
+        if self.device.type == "cuda":  # the stage's queued kernels are its time, not the next stage's
+            torch.cuda.synchronize(self.device)
         now = time.perf_counter()
         self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t
         self._t = now
