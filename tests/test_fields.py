@@ -76,16 +76,22 @@ def _reference_hash_encoding(enc: HashEncoding, x: torch.Tensor) -> torch.Tensor
     return torch.cat(out, -1)
 
 
-def test_hash_encoding_matches_reference_and_is_differentiable_in_points():
-    enc = HashEncoding(HashEncodingConfig(6, 2, 12, 4, 64, init_scale=1.0))
-    assert enc._dense_levels and enc._hashed_levels  # both indexing modes exercised
+@pytest.mark.parametrize("config, index_dtype", [
+    (HashEncodingConfig(6, 2, 12, 4, 64, init_scale=1.0), torch.int32),  # dense and hashed levels
+    (HashEncodingConfig(2, 2, 21, 1024, 2048, init_scale=1.0), torch.int64)])  # too big for int32 hashing
+def test_hash_encoding_matches_reference_and_is_differentiable_in_points(config, index_dtype):
+    enc = HashEncoding(config)
+    assert enc.corners(torch.rand(2, 3))[0].dtype == index_dtype
+    if index_dtype == torch.int32:
+        assert 0 < enc._num_dense < config.num_levels  # both indexing modes exercised
     x = torch.rand(300, 3, dtype=torch.float32, requires_grad=True)
     out, ref = enc(x), _reference_hash_encoding(enc, x)
     torch.testing.assert_close(out, ref)
-    g = torch.autograd.grad(out.sum(), x)[0]
-    g_ref = torch.autograd.grad(ref.sum(), x)[0]
+    g, g_table = torch.autograd.grad(out.square().sum(), [x, enc.table])
+    g_ref, g_table_ref = torch.autograd.grad(ref.square().sum(), [x, enc.table])
     torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-3)
-    assert g.abs().sum() > 0
+    torch.testing.assert_close(g_table, g_table_ref)
+    assert g.abs().sum() > 0 and g_table.abs().sum() > 0
     # the gradient is the derivative: central differences inside one cell
     x0 = torch.full((1, 3), 0.3131)
     eps = 1e-4

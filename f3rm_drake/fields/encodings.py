@@ -49,20 +49,28 @@ class HashEncodingConfig:
         return math.exp(math.log(self.max_resolution / self.min_resolution) / max(self.num_levels - 1, 1))
 
 
-class _GatherRows(torch.autograd.Function):
-    """``table[idx]`` whose backward is one ``index_add_`` (much faster on CPU)."""
+class _Interpolate(torch.autograd.Function):
+    """Sum over each row of ``w * table[idx]`` ((M, 8) rows and weights -> (M, F)): the forward is one
+    ``embedding_bag`` (no (M, 8, F) gather), the backward one ``index_add_`` into the table, and a
+    gather for the weights' gradient only when the points need one."""
 
     @staticmethod
-    def forward(ctx, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(idx)
-        ctx.table_shape = table.shape
-        return table.index_select(0, idx)
+    def forward(ctx, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(table, idx, w)
+        return torch.nn.functional.embedding_bag(idx, table, per_sample_weights=w.to(table.dtype), mode="sum")
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        (idx,) = ctx.saved_tensors
-        out = torch.zeros(ctx.table_shape, dtype=grad.dtype, device=grad.device)
-        return out.index_add_(0, idx, grad), None
+        table, idx, w = ctx.saved_tensors
+        grad_table = grad_w = None
+        if ctx.needs_input_grad[0]:
+            rows = (w.to(grad.dtype)[:, :, None] * grad[:, None, :]).reshape(-1, grad.shape[1])
+            # int64 rows: index_add_ with int32 ones takes a path 5x slower on the CPU
+            grad_table = torch.zeros_like(table, dtype=grad.dtype).index_add_(0, idx.reshape(-1).long(), rows)
+        if ctx.needs_input_grad[2]:
+            feats = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
+            grad_w = torch.bmm(feats.to(grad.dtype), grad[:, :, None])[..., 0].to(w.dtype)
+        return grad_table, None, grad_w
 
 
 class HashEncoding(torch.nn.Module):
@@ -86,16 +94,24 @@ class HashEncoding(torch.nn.Module):
         for s in sizes:
             offsets.append(offsets[-1] + s)
         self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.float32), persistent=False)
-        self.register_buffer("_offsets", torch.tensor(offsets[:-1], dtype=torch.int64), persistent=False)
-        self._dense_levels = [i for i, d in enumerate(dense) if d]
-        self._hashed_levels = [i for i, d in enumerate(dense) if not d]
+        self._num_dense = sum(dense)  # resolutions grow, so the dense levels are the first ones
+        assert all(dense[:self._num_dense]) and not any(dense[self._num_dense:])
         self._table_size = table
+        # Indices in int32 where nothing can overflow (half the memory traffic of int64): a hashed
+        # corner's coordinate (<= res) times its prime reduced modulo the table size keeps the hash's
+        # low bits exact, since the table size is a power of two.
+        small = (max(resolutions) + 1) * table < 2**31 and offsets[-1] < 2**31
+        itype = torch.int32 if small else torch.int64
+        primes = [p % table for p in _PRIMES] if small else list(_PRIMES)
+        self.register_buffer("_offsets", torch.tensor(offsets[:-1], dtype=itype), persistent=False)
         # Dense levels: a vertex's index is base + cx + s cy + s^2 cz, s = res + 1.
         strides = torch.tensor([[1, r + 1, (r + 1) ** 2] for r in resolutions], dtype=torch.int64)
         corners = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
-        self.register_buffer("_strides", strides, persistent=False)
-        self.register_buffer("_corner_offsets", strides @ corners.T, persistent=False)  # (L, 8)
-        self.register_buffer("_primes", torch.tensor(_PRIMES, dtype=torch.int64), persistent=False)
+        self.register_buffer("_strides", strides.to(itype), persistent=False)
+        self.register_buffer("_corner_rows", (strides @ corners.T + self._offsets[:, None]).to(itype),
+                             persistent=False)  # (L, 8): each corner's row offset at base 0, level offset included
+        self.register_buffer("_primes", torch.tensor(primes, dtype=itype), persistent=False)
+        self.register_buffer("_bits", torch.arange(2, dtype=itype), persistent=False)
         self.table = torch.nn.Parameter(
             (torch.rand(offsets[-1], cfg.features_per_level) * 2 - 1) * cfg.init_scale)
         #: When set, ``forward(x)`` returns ``replay(self, x)`` instead (see ``distill.CompactHashTraining``).
@@ -106,8 +122,8 @@ class HashEncoding(torch.nn.Module):
         return self.config.num_levels * self.config.features_per_level
 
     def corners(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Table rows (N, L, 8) int64 of each point's cell corners per level, and their trilinear weights
-        (N, L, 8) (corner c = cx + 2 cy + 4 cz; differentiable in ``x``)."""
+        """Table rows (N, L, 8) of each point's cell corners per level (int32, or int64 for tables too big
+        for it), and their trilinear weights (N, L, 8) (corner c = cx + 2 cy + 4 cz; differentiable in ``x``)."""
         n, cfg = x.shape[0], self.config
         res = self.resolutions[None, :, None]
         pos = x.clamp(0.0, 1.0).unsqueeze(1) * res  # (N, L, 3)
@@ -116,19 +132,19 @@ class HashEncoding(torch.nn.Module):
         w1 = torch.stack([1 - frac, frac], dim=-1)  # (N, L, 3, 2)
         w = (w1[:, :, 0, None, None, :] * w1[:, :, 1, None, :, None] * w1[:, :, 2, :, None, None])
         w = w.reshape(n, cfg.num_levels, 8)
-        b = base.long()
-        idx = torch.empty(n, cfg.num_levels, 8, dtype=torch.int64, device=x.device)
-        if self._dense_levels:
-            d = self._dense_levels
-            flat = (b[:, d] * self._strides[d]).sum(-1)  # (N, Ld)
-            idx[:, d] = flat[..., None] + self._corner_offsets[d]
-        if self._hashed_levels:
-            h = self._hashed_levels
-            v = b[:, h, :, None] + torch.arange(2, device=x.device)  # (N, Lh, 3, 2)
-            v = v * self._primes[:, None]
+        b = base.to(self._offsets.dtype)
+        parts = []
+        nd = self._num_dense
+        if nd:
+            s = self._strides[:nd]
+            flat = b[:, :nd, 0] * s[:, 0] + b[:, :nd, 1] * s[:, 1] + b[:, :nd, 2] * s[:, 2]  # (N, Ld)
+            parts.append(flat[..., None] + self._corner_rows[:nd])
+        if nd < cfg.num_levels:
+            v = (b[:, nd:, :, None] + self._bits) * self._primes[:, None]  # (N, Lh, 3, 2)
             hashed = v[:, :, 0, None, None, :] ^ v[:, :, 1, None, :, None] ^ v[:, :, 2, :, None, None]
-            idx[:, h] = (hashed & (self._table_size - 1)).reshape(n, len(h), 8)
-        return idx + self._offsets[:, None], w
+            hashed = (hashed & (self._table_size - 1)).reshape(n, cfg.num_levels - nd, 8)
+            parts.append(hashed + self._offsets[nd:, None])
+        return (torch.cat(parts, 1) if len(parts) > 1 else parts[0]), w
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.replay is not None:
@@ -200,8 +216,7 @@ def hash_encoding(config: HashEncodingConfig) -> HashEncoding | TcnnHashEncoding
 def interpolate(table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Sum over the last axis of ``w * table[idx]``: (N, L, 8) rows and weights -> (N, L * F)."""
     n, levels, corners = idx.shape
-    feats = _GatherRows.apply(table, idx.reshape(-1)).reshape(n * levels, corners, table.shape[1])
-    out = torch.bmm(w.reshape(n * levels, 1, corners).to(feats.dtype), feats)
+    out = _Interpolate.apply(table, idx.reshape(n * levels, corners), w.reshape(n * levels, corners))
     return out.reshape(n, levels * table.shape[1])
 
 
