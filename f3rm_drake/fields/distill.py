@@ -286,7 +286,7 @@ def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, l
     history = []
     bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False)
     try:
-        for _ in bar:
+        for step in bar:
             loss = torch.zeros((), device=device)
             for ti, term in enumerate(terms):
                 idx = torch.randint(0, term.points.shape[0], (min(rays_per_batch, term.points.shape[0]),),
@@ -300,10 +300,11 @@ def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, l
             loss.backward()
             opt.step()
             sched.step()
-            history.append(loss.item())
-            bar.set_postfix(loss=f"{history[-1]:.4g}")
+            history.append(loss.detach())  # read back every 25 steps: no GPU wait per step
+            if step % 25 == 0 or step == steps - 1:
+                bar.set_postfix(loss=f"{float(history[-1]):.4g}")
     finally:
         for t in tables:
             t.encoding.replay = None
             t.write_back()
-    return history
+    return torch.stack(history).tolist() if history else []

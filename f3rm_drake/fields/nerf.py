@@ -315,8 +315,9 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         opt.step()
         if pose_opt is not None:
             pose_opt.step()
-        psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
-        bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}", samples=len(ray_idx) // len(o))
+        if step % 25 == 0 or step == steps - 1:  # read back now and then: no GPU wait per step
+            psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
+            bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}", samples=len(ray_idx) // len(o))
         if on_step is not None:
             on_step(step + 1, field)
         if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
