@@ -8,7 +8,8 @@ all evaluated at the TRUE held-out poses.
 must hold its true poses (``ground_truth.json["cameras"]["true_X_WC"]``, as written by
 ``f3rm-drake scan --pose-noise``); without it a generated scene is scanned with that noise.
 ``--field nerf`` trains ``nerf.cpu_config`` (on another device the paper's ``NerfConfig``) at the
-scan's width (use ``--width 320 --height 180`` on a CPU) and adds a fourth field: the written poses with the nerf's own SO3xR3 refinement.
+scan's width (use ``--width 320 --height 180`` on a CPU) and adds a fourth field: the written poses
+with the nerf's own SO3xR3 refinement.
 """
 
 from __future__ import annotations
