@@ -22,7 +22,7 @@ from f3rm_drake.bench.common import PeakMemory, print_table
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.fusion import FusionConfig
 from f3rm_drake.fields.heads import frequency_feature_head
-from f3rm_drake.fields.nerf import NerfConfig, cpu_config, train_nerf_field
+from f3rm_drake.fields.nerf import NerfConfig, device_config, train_nerf_field
 from f3rm_drake.fields.synthetic import FeatureFunction, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import (build_fusion_field, evaluate_field, field_bounds, pose_refinement_report,
                                         split_frames)
@@ -69,8 +69,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
             overrides[key] = json.loads(value)
         except ValueError:  # a bare string, e.g. background=learned
             overrides[key] = value
-    cfg = cpu_config(args.nerf_width, **overrides) if args.device == "cpu" else \
-        NerfConfig(max_image_width=args.nerf_width, **overrides)
+    cfg = device_config(args.device, args.nerf_width, **overrides)
     eval_width = max(dataset.intrinsics.width // 2, 1)  # every 2nd pixel
     clock = {"train": 0.0, "last": time.perf_counter()}
     curve, reached = [], {}

@@ -79,7 +79,7 @@ def main(argv: list[str]) -> int:
         builds = [("written (noisy)", dataset, False), ("registered", dataset.with_poses(registered), False),
                   ("true", truth, False)]
         if args.field == "nerf":
-            from f3rm_drake.fields.nerf import NerfConfig, cpu_config, train_nerf_field
+            from f3rm_drake.fields.nerf import device_config, train_nerf_field
 
             builds.insert(1, ("written + SO3xR3", dataset, True))
         rows = []
@@ -87,9 +87,9 @@ def main(argv: list[str]) -> int:
             t0 = time.perf_counter()
             if args.field == "fusion":
                 field = build_fusion_field(views, train, teacher, features, box, device=args.device, progress=False)
-            else:  # the CPU's reduced nerf, or the paper's at this scan's width
-                make = cpu_config if args.device == "cpu" else lambda w, **kw: NerfConfig(max_image_width=w, **kw)
-                cfg = make(dataset.intrinsics.width, feature_steps=args.nerf_feature_steps, pose_refinement=so3)
+            else:
+                cfg = device_config(args.device, dataset.intrinsics.width, feature_steps=args.nerf_feature_steps,
+                                    pose_refinement=so3)
                 field = train_nerf_field(views, train, teacher, features, box, cfg, args.device,
                                          steps=args.nerf_steps, progress=True)
             build_s = time.perf_counter() - t0

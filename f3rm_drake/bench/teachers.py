@@ -79,6 +79,13 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def _native_bf16() -> bool:
+    """Whether teachers compute in bf16 on this CPU (it has native bf16)."""
+    from f3rm_drake.teachers.teacher import resolve_compute_dtype
+
+    return resolve_compute_dtype("cpu", None) == torch.bfloat16
+
+
 def default_dtypes(device: str) -> str:
     """fp32 and the dtype teachers autocast to on ``device`` (none more where that is fp32)."""
     from f3rm_drake.teachers.teacher import resolve_compute_dtype
@@ -123,7 +130,7 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
         dt = time.perf_counter() - t0
     peak = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else mem.peak_mb
     ips = n_batches * batch_size / dt
-    native = dtype == "bf16" and device == "cpu" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    native = dtype == "bf16" and device == "cpu" and _native_bf16()
     target = TARGETS_BF16_CPU.get(name) if native else None  # the targets are for native bf16
     return {"teacher": name, "dtype": dtype, "grid": f"{out.shape[2]}x{out.shape[1]}",
             "batch": batch_size, "images": n_batches * batch_size, "img/s": ips, "s/img": 1.0 / ips,
@@ -162,7 +169,7 @@ def main(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     args.dtypes = args.dtypes or default_dtypes(args.device)
     load = os.getloadavg()
-    native_bf16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    native_bf16 = _native_bf16()
     print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} on {os.cpu_count()} CPUs", flush=True)
     print(f"CPU {cpu_name()}, native bf16: {'yes' if native_bf16 else 'no'}", flush=True)

@@ -83,6 +83,13 @@ def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
         **overrides)
 
 
+def device_config(device: str | torch.device, max_image_width: int, **overrides: Any) -> NerfConfig:
+    """``cpu_config`` on a CPU, else the paper's ``NerfConfig``, at ``max_image_width`` (the benchmarks' choice)."""
+    if torch.device(device).type == "cpu":
+        return cpu_config(max_image_width, **overrides)
+    return NerfConfig(max_image_width=max_image_width, **overrides)
+
+
 def _trunc_exp(x: torch.Tensor) -> torch.Tensor:
     return torch.exp(x.clamp(-15.0, 15.0))
 
