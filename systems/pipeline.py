@@ -70,6 +70,26 @@ class PipelineConfig:
     execution: ExecutionConfig = dataclasses.field(default_factory=ExecutionConfig)
     progress: bool = False
 
+    def field_config(self):
+        """The ``FusionConfig`` / ``NerfConfig`` its fields train with (``field_steps`` applied)."""
+        from f3rm_drake.fields.training import effective_config
+
+        return effective_config(self.field, self.fusion_config(), self.field_steps)
+
+    def hash_backend(self) -> str:
+        """The hash grid backend its fields train with on ``device``: tiny-cuda-nn on a GPU that has it."""
+        from f3rm_drake.fields.encodings import resolve_hash_backend
+
+        return resolve_hash_backend(self.field_config().hash_backend, self.device)
+
+    def fusion_config(self):
+        """The ``FusionConfig`` of ``fusion`` (None for a nerf field: its defaults)."""
+        if self.field != "fusion":
+            return None
+        from f3rm_drake.fields.fusion import FusionConfig
+
+        return FusionConfig(**self.fusion)
+
 
 class StageTimes(dict):
     """Wall seconds per stage (sums over calls)."""
@@ -105,25 +125,19 @@ def learn_field(scan_dir: str | Path, config: PipelineConfig, times: StageTimes)
     """The teacher's feature cache and the field for a scan (trained once, then loaded; retrained
     when the saved field's ``metrics.json`` records other settings)."""
     from f3rm_drake.fields import load_field, train_field
-    from f3rm_drake.fields.training import effective_config, trained_with
+    from f3rm_drake.fields.training import trained_with
     from f3rm_drake.teachers import extract_features, get_spec
 
     scan_dir = Path(scan_dir)
     field_dir = scan_dir / "fields" / f"{config.teacher}_{config.field}"
-    field_config = None
-    if config.field == "fusion":
-        from f3rm_drake.fields.fusion import FusionConfig
-
-        field_config = FusionConfig(**config.fusion)
-    if (field_dir / "config.json").is_file() and trained_with(
-            field_dir, effective_config(config.field, field_config, config.field_steps), config.device):
+    if (field_dir / "config.json").is_file() and trained_with(field_dir, config.field_config(), config.device):
         return load_field(field_dir, device=config.device)
     if get_spec(config.teacher).kind != "field":
         with times.timer("teacher"):
             extract_features(scan_dir, config.teacher, progress=config.progress, device=config.device)
     with times.timer("field"):
         return train_field(scan_dir, config.teacher, field=config.field, steps=config.field_steps,
-                           device=config.device, out=field_dir, config=field_config,
+                           device=config.device, out=field_dir, config=config.fusion_config(),
                            progress=config.progress, evaluate=False)
 
 
@@ -254,13 +268,8 @@ def build_pipeline_diagram(scene_dir: str | Path, scan_out: str | Path, tasks: l
         builder.Connect(scan_port, gate.get_input_port(0))
         builder.Connect(teacher.get_output_port(0), gate.get_input_port(1))
         scan_port = gate.get_output_port(0)
-    field_config = None
-    if config.field == "fusion":
-        from f3rm_drake.fields.fusion import FusionConfig
-
-        field_config = FusionConfig(**config.fusion)
     learner = builder.AddNamedSystem("field_learner", FeatureFieldLearner(
-        config.teacher, config.field, device=config.device, steps=config.field_steps, config=field_config,
+        config.teacher, config.field, device=config.device, steps=config.field_steps, config=config.fusion_config(),
         evaluate=False))
     builder.Connect(scan_port, learner.get_input_port(0))
     builder.ExportOutput(scanner.get_output_port(0), "scan")

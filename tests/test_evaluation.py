@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 import os
+import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -202,6 +204,23 @@ def test_a_sweep_with_other_settings_is_refused_where_records_were_made(tmp_path
     # the device, and the language settings a few-shot trial never reads, may differ
     elsewhere = PipelineConfig(teacher="density", device="cuda", language={"steps": 1})
     new = harness.run_sweep(specs, tmp_path, elsewhere, trial_fn=fake_trial, prepare=False, progress=False)
+    assert [r["id"] for r in new] == [specs[1]["id"]] and new[0]["hash_backend"] == "torch"
+
+
+def test_a_sweep_resumed_where_the_device_picks_other_hash_grids_is_refused(tmp_path, monkeypatch):
+    from f3rm_drake.systems.pipeline import PipelineConfig
+
+    specs = fewshot_trials("density", scenes=1, tasks=("mug_lip", "mug_handle"))
+    harness.run_sweep(specs[:1], tmp_path, PipelineConfig(teacher="density"), trial_fn=fake_trial, prepare=False,
+                      progress=False)
+    monkeypatch.setitem(sys.modules, "tinycudann", types.ModuleType("tinycudann"))  # a GPU that has tiny-cuda-nn
+    gpu = PipelineConfig(teacher="density", device="cuda")
+    assert gpu.hash_backend() == "tcnn"
+    with pytest.raises(ValueError, match='with hash_backend="torch", this run has hash_backend="tcnn".*'
+                                         'hash_backend=torch keeps'):
+        harness.run_sweep(specs, tmp_path, gpu, trial_fn=fake_trial, prepare=False, progress=False)
+    torch_grids = PipelineConfig(teacher="density", device="cuda", fusion={**gpu.fusion, "hash_backend": "torch"})
+    new = harness.run_sweep(specs, tmp_path, torch_grids, trial_fn=fake_trial, prepare=False, progress=False)
     assert [r["id"] for r in new] == [specs[1]["id"]]
 
 

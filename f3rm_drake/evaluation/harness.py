@@ -57,13 +57,17 @@ def is_done(out: Path, spec: dict) -> bool:
 
 
 #: ``PipelineConfig`` fields that do not change a trial's outcome (free to differ on resume), and the
-#: inference settings a protocol does not use.
+#: inference settings a protocol does not use. The device is compared by what it decides: the hash grid
+#: backend (``hash_backend`` in the record).
 UNCOMPARED_SETTINGS = ("device", "progress")
 UNUSED_SETTINGS = {"fewshot": "language", "language": "inference"}
 
 
 def _comparable(settings: dict, protocol: str) -> dict:
-    return {k: v for k, v in settings.items() if k not in (*UNCOMPARED_SETTINGS, UNUSED_SETTINGS.get(protocol))}
+    out = {k: v for k, v in settings.items() if k not in (*UNCOMPARED_SETTINGS, UNUSED_SETTINGS.get(protocol))}
+    if isinstance(out.get("fusion"), dict):  # compared as the backend it resolves to ("auto" is torch on a CPU)
+        out["fusion"] = {k: v for k, v in out["fusion"].items() if k != "hash_backend"}
+    return out
 
 
 def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
@@ -72,12 +76,14 @@ def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
     if not dataclasses.is_dataclass(config):
         return None
     settings = json.loads(json.dumps(dataclasses.asdict(config)))  # tuples as lists, as read back from JSON
+    backend = _hash_backend(config)
     for spec in specs:
         record = finished_record(out, spec)
         if record is None:
             continue
-        mine = _comparable(settings, spec["protocol"])
-        theirs = _comparable(record.get("pipeline", {}), spec["protocol"])
+        mine = {**_comparable(settings, spec["protocol"]), **backend}
+        theirs = {**_comparable(record.get("pipeline", {}), spec["protocol"]),
+                  **{k: record.get(k, "torch") for k in backend}}
         for key in sorted(set(mine) | set(theirs)):
             a, b = theirs.get(key, _UNSET), mine.get(key, _UNSET)
             if a != b:
@@ -86,11 +92,20 @@ def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
                     key, a, b = f"{key}.{sub}", a.get(sub, _UNSET), b.get(sub, _UNSET)
                 return (f"{record_path(out, spec)} was made with {_setting(key, a)}, this run has "
                         f"{_setting(key, b)}: use another --out for other settings (finished trials are "
-                        f"never redone, so one directory holds one setting)")
+                        f"never redone, so one directory holds one setting)" + _BACKEND_HINT * (key == "hash_backend"))
     return None
 
 
 _UNSET = object()
+_BACKEND_HINT = ("; the device picks the hash grids (tiny-cuda-nn on a GPU that has it): the field setting "
+                 "hash_backend=torch keeps PyTorch grids")
+
+
+def _hash_backend(config) -> dict:
+    """``{"hash_backend": ...}``, the backend ``config``'s fields train with (records without one had PyTorch
+    grids), or {} for a config that trains no fields. On resume on a GPU with tiny-cuda-nn, the cached fields
+    would be retrained with other grids, and one table would mix both."""
+    return {"hash_backend": config.hash_backend()} if callable(getattr(config, "hash_backend", None)) else {}
 
 
 def _setting(key: str, value) -> str:
@@ -119,7 +134,8 @@ def ensure_scan(spec: dict, out: Path, config, times):
 
 def _base_record(spec: dict, config) -> dict:
     return {"format": RECORD_FORMAT, "version": RECORD_VERSION, "status": "done", **spec,
-            "pipeline": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else {}}
+            "pipeline": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else {},
+            **_hash_backend(config)}
 
 
 def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
