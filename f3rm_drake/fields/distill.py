@@ -175,8 +175,8 @@ class _CompactTable:
     def replay(self, term: int, batch: torch.Tensor) -> Callable[[HashEncoding, torch.Tensor], torch.Tensor]:
         idx, w = self.corners[term]
         levels = self.encoding.config.num_levels
-        idx = idx.index_select(0, batch).to(self.param.device, torch.int64).reshape(-1, levels, 8)
-        w = w.index_select(0, batch).to(self.param.device).reshape(-1, levels, 8)
+        idx = idx.index_select(0, batch).to(torch.int64).reshape(-1, levels, 8)
+        w = w.index_select(0, batch).reshape(-1, levels, 8)
 
         def encode(_enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
             if x.shape[0] != idx.shape[0] or x.requires_grad:
@@ -197,7 +197,8 @@ def _compact_tables(params: list[torch.nn.Parameter], terms: list[DistillTerm], 
     Exactness: with fixed points only the rows at their cell corners ever get a gradient, and Adam
     without weight decay leaves a row whose gradient has always been zero unchanged; so Adam on
     the gathered rows, scattered back afterwards, is dense Adam on the table. The corner rows and
-    trilinear weights of every point are computed once here instead of at every step.
+    trilinear weights of every point are computed once here instead of at every step, and kept on the
+    table's device (no host-to-device copy per step on a GPU: 4 B + 4 B per point, level and corner).
     """
     trainable = {id(p) for p in params}
     calls: dict[int, dict[HashEncoding, int]] = {}
@@ -227,8 +228,8 @@ def _compact_tables(params: list[torch.nn.Parameter], terms: list[DistillTerm], 
             def record(enc: HashEncoding, x: torch.Tensor) -> torch.Tensor:
                 idx, w = enc.corners(x)
                 store = recorded[enc].setdefault(ti, ([], []))
-                store[0].append(idx.to(torch.int32).cpu())
-                store[1].append(w.cpu())
+                store[0].append(idx.to(torch.int32))
+                store[1].append(w)
                 left[0] -= 1
                 if left[0] == 0:
                     raise _StopForward
@@ -239,18 +240,19 @@ def _compact_tables(params: list[torch.nn.Parameter], terms: list[DistillTerm], 
     tables = []
     for enc, per_term in recorded.items():
         idx = {ti: torch.cat(i) for ti, (i, _) in per_term.items()}
-        used = torch.zeros(enc.table.shape[0], dtype=torch.bool)
+        table_device = enc.table.device
+        used = torch.zeros(enc.table.shape[0], dtype=torch.bool, device=table_device)
         for i in idx.values():
             used[i.reshape(-1).long()] = True
         rows = used.nonzero().reshape(-1)
-        remap = torch.full((enc.table.shape[0],), -1, dtype=torch.int32)
-        remap[rows] = torch.arange(rows.numel(), dtype=torch.int32)
+        remap = torch.full((enc.table.shape[0],), -1, dtype=torch.int32, device=table_device)
+        remap[rows] = torch.arange(rows.numel(), dtype=torch.int32, device=table_device)
         corners = {}
         for ti, (_, w) in per_term.items():
             rays = terms[ti].points.shape[0]
             corners[ti] = (remap.index_select(0, idx[ti].reshape(-1)).reshape(rays, -1), torch.cat(w).reshape(rays, -1))
-        param = torch.nn.Parameter(enc.table.detach()[rows.to(enc.table.device)].clone())
-        tables.append(_CompactTable(enc, rows.to(enc.table.device), param, corners))
+        param = torch.nn.Parameter(enc.table.detach()[rows].clone())
+        tables.append(_CompactTable(enc, rows, param, corners))
     return tables
 
 
@@ -277,7 +279,9 @@ def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, l
     copy of the rows the points touch (exactly the same result, much less work per step).
     """
     params = [p for p in params if p.requires_grad]
-    terms = [t for t in terms if t.points.shape[0] > 0]
+    # on the training device once, not a batch's copy per step
+    terms = [dataclasses.replace(t, points=t.points.to(device), targets=t.targets.to(device))
+             for t in terms if t.points.shape[0] > 0]
     tables = _compact_tables(params, terms, device) if compact_tables and steps > 0 else []
     replaced = {id(t.encoding.table) for t in tables}
     opt = make_optimizer([p for p in params if id(p) not in replaced] + [t.param for t in tables], lr)
@@ -290,12 +294,12 @@ def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, l
             loss = torch.zeros((), device=device)
             for ti, term in enumerate(terms):
                 idx = torch.randint(0, term.points.shape[0], (min(rays_per_batch, term.points.shape[0]),),
-                                    generator=gen).sort().values  # sorted: neighbouring rays, nearby table rows
+                                    generator=gen).sort().values.to(device)  # sorted: nearby table rows
                 for t in tables:
                     t.encoding.replay = t.replay(ti, idx) if ti in t.corners else None
-                pts = term.points.index_select(0, idx).to(device)
+                pts = term.points.index_select(0, idx)
                 pred = term.predict(pts.reshape(-1, 3)).reshape(*pts.shape[:2], -1).mean(1)
-                loss = loss + torch.mean((pred - term.targets.index_select(0, idx).to(device, torch.float32)) ** 2)
+                loss = loss + torch.mean((pred - term.targets.index_select(0, idx).float()) ** 2)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
