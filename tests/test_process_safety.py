@@ -24,3 +24,30 @@ def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-2000:]}"
     assert "survived" in proc.stdout
+
+
+def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
+    import resource
+
+    import pytest
+    import torch
+
+    from f3rm_drake import heap
+
+    if heap._LIBC is None:
+        pytest.skip("not glibc: retained_heap is a no-op")
+
+    def faults_of_allocations() -> int:
+        """Minor page faults of allocating, writing and freeing a 64 MB tensor 8 times."""
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(8):
+            torch.ones(16 * 2**20).sum()
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+    pages = 64 * 2**20 // resource.getpagesize()
+    assert faults_of_allocations() > 6 * pages  # unmapped when freed: every allocation faults its pages in
+    with heap.retained_heap():
+        with heap.retained_heap():  # nested: the outer one's span
+            pass
+        assert faults_of_allocations() < 2 * pages  # the first allocation's pages are reused
+    assert faults_of_allocations() > 6 * pages  # glibc's defaults again

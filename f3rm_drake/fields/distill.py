@@ -21,6 +21,7 @@ from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.encodings import HashEncoding, interpolate
 from f3rm_drake.fields.rendering import camera_rays, composite_weights, sample_rays, weight_quantile_samples
+from f3rm_drake.heap import retained_heap
 from f3rm_drake.teachers.base import FeatureMaps
 
 
@@ -270,6 +271,7 @@ def _with_replay(encodings: list[HashEncoding], replay, run: Callable[[], object
             e.replay = None
 
 
+@retained_heap()
 def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, lr: float,
             device: torch.device | str, progress: bool = True, desc: str = "distil",
             seed: int = 0, compact_tables: bool = True) -> list[float]:

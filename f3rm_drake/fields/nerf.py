@@ -27,6 +27,7 @@ from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_o
 from f3rm_drake.fields.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
 from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
 from f3rm_drake.fields.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
+from f3rm_drake.heap import retained_heap
 from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.teachers.base import FeatureMaps
 
@@ -233,6 +234,7 @@ def _checkpoint_path(out: Path) -> Path:
     return out.parent / f".{out.name}.checkpoint.pt"
 
 
+@retained_heap()
 def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
                      bounds: np.ndarray, config: NerfConfig | None = None, device: str | torch.device = "cpu",
                      steps: int | None = None, progress: bool = True, checkpoint_dir: Path | None = None,

@@ -1,0 +1,52 @@
+"""Keeping freed memory in the process while a CPU training loop runs (glibc only; elsewhere a no-op).
+
+Each training step allocates and frees tensors of tens to hundreds of MB. glibc serves those with
+``mmap`` and unmaps them when freed, so the next step faults every page back in, zero-filled: 11 % of the
+process's CPU time in a CPU nerf training went to the kernel. Inside ``retained_heap()`` they come from
+the heap and stay there (``M_MMAP_MAX`` 0, ``M_TRIM_THRESHOLD`` 2 GiB); on leaving it glibc's defaults are
+back and ``malloc_trim`` gives the free memory to the OS. Measured in ``docs/fields.md``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import threading
+from typing import Iterator
+
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # mallopt parameters (malloc.h)
+_DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_MAX = 128 * 1024, 65536  # glibc's defaults
+_RETAINED_TRIM_THRESHOLD = 2**31 - 1
+_lock = threading.Lock()
+_depth = 0
+
+
+def _glibc():
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+
+
+_LIBC = _glibc()
+
+
+@contextlib.contextmanager
+def retained_heap() -> Iterator[None]:
+    """Freed memory stays in the process while inside (nested uses share the outermost's span)."""
+    global _depth
+    with _lock:
+        _depth += 1
+        if _depth == 1 and _LIBC is not None:
+            _LIBC.mallopt(_M_MMAP_MAX, 0)
+            _LIBC.mallopt(_M_TRIM_THRESHOLD, _RETAINED_TRIM_THRESHOLD)
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0 and _LIBC is not None:
+                _LIBC.mallopt(_M_MMAP_MAX, _DEFAULT_MMAP_MAX)
+                _LIBC.mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
+                _LIBC.malloc_trim(0)
