@@ -4,7 +4,8 @@ Each training step allocates and frees tensors of tens to hundreds of MB. glibc 
 ``mmap`` and unmaps them when freed, so the next step faults every page back in, zero-filled: 11 % of the
 process's CPU time in a CPU nerf training went to the kernel. Inside ``retained_heap()`` they come from
 the heap and stay there (``M_MMAP_MAX`` 0, ``M_TRIM_THRESHOLD`` 2 GiB); on leaving it glibc's defaults are
-back and ``malloc_trim`` gives the free memory to the OS. Measured in ``docs/fields.md``.
+back and ``malloc_trim`` gives the free memory to the OS. The price is a higher peak while inside (the
+heap fragments: +14 % in a nerf benchmark). Measured in ``docs/fields.md``.
 """
 
 from __future__ import annotations
