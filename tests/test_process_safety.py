@@ -3,6 +3,8 @@
 On GPU-less machines VTK renders through Mesa's LLVM; a later first import of
 ``torch._dynamo`` (triton) segfaulted the process (it crashed ``make demo``).
 Run in a subprocess, since the failure mode is a segfault.
+
+Also: the training loops' process-wide allocator setting (``heap.retained_heap``) holds only inside them.
 """
 
 import subprocess
