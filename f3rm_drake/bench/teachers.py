@@ -117,18 +117,15 @@ def bench_teacher(name: str, dtype: str, images: int, batch_size: int, device: s
     out = teacher.encode(batch)  # warm-up (also checks the grid)
     gflop = count_gflop(teacher, batch)
     assert tuple(out.shape[1:3][::-1]) == teacher.grid_size(width, height)
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
     n_batches = max(1, images // batch_size)
-    with PeakMemory() as mem:
+    with PeakMemory(device) as mem:
         t0 = time.perf_counter()
         for _ in range(n_batches):
             out = teacher.encode(batch)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         dt = time.perf_counter() - t0
-    peak = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else mem.peak_mb
+    peak = mem.peak_gpu_mb if mem.peak_gpu_mb is not None else mem.peak_mb
     ips = n_batches * batch_size / dt
     native = dtype == "bf16" and device == "cpu" and _native_bf16()
     target = TARGETS_BF16_CPU.get(name) if native else None  # the targets are for native bf16
