@@ -28,7 +28,7 @@ def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     assert "survived" in proc.stdout
 
 
-def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
+def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap(monkeypatch):
     import resource
 
     import pytest
@@ -53,3 +53,6 @@ def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
             pass
         assert faults_of_allocations() < 2 * pages  # the first allocation's pages are reused
     assert faults_of_allocations() > 6 * pages  # glibc's defaults again
+    monkeypatch.setenv("F3RM_DRAKE_RETAIN_HEAP", "0")  # turned off (memory over speed)
+    with heap.retained_heap():
+        assert faults_of_allocations() > 6 * pages
