@@ -15,7 +15,10 @@ w, h``, ``camera_model: OPENCV``) and ``frames``, each with ``file_path``,
 ``transform_matrix`` (camera-to-world, OpenGL convention, as nerfstudio) and
 optionally ``depth_file_path``, ``label_file_path`` and ``mask_path`` (nerfstudio's
 key: pixels where the mask is 0 supervise nothing; simulated scans mask the robot and
-the background beyond the table). Extra keys:
+the background beyond the table). Scans of real cameras may also give the intrinsics per
+frame and a lens (``camera_model`` ``OPENCV`` with ``k1, k2, k3, p1, p2``, or ``OPENCV_FISHEYE``
+with ``k1..k4``): such frames are resampled onto one pinhole camera when read (``data.lens``),
+and depth may be ``.npy`` arrays (as nerfstudio reads them). Extra keys:
 ``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``f3rm_drake_version``
 and ``world_from_nerf`` (4x4; maps the nerfstudio world to the robot base
 frame W; identity for simulated scans, supply it for real scans).
@@ -30,6 +33,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from f3rm_drake.data.lens import (DEFAULT_MODEL, DISTORTION_KEYS, INTRINSIC_KEYS, Lens, resample,
+                                  resampling_maps)
 from f3rm_drake.frames import is_rigid_transform, opencv_to_opengl, opengl_to_opencv
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 
@@ -96,13 +101,15 @@ def backproject_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, X_WC: n
 
 @dataclasses.dataclass
 class Frame:
-    """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base."""
+    """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base; ``lens``: the
+    frame's own camera where it is not the scan's pinhole (its files are resampled when read)."""
 
     image_path: Path
     X_WC: np.ndarray
     depth_path: Path | None = None
     label_path: Path | None = None
     mask_path: Path | None = None
+    lens: Lens | None = None
 
 
 class ScanDataset:
@@ -153,25 +160,24 @@ class ScanDataset:
         """Reads and checks ``root/transforms.json``; raises ValueError on bad content."""
         root = Path(root)
         meta = read_json(root / TRANSFORMS, "scan transforms file")
-        try:
-            intr = CameraIntrinsics(
-                int(meta["w"]), int(meta["h"]), float(meta["fl_x"]), float(meta["fl_y"]),
-                float(meta["cx"]), float(meta["cy"]),
-            )
-        except KeyError as e:
-            raise ValueError(f"{root / TRANSFORMS}: missing intrinsics key {e}") from e
+        where = str(root / TRANSFORMS)
         world_from_nerf = np.asarray(meta.get("world_from_nerf", np.eye(4)), dtype=float)
         if not is_rigid_transform(world_from_nerf):
-            raise ValueError(f"{root / TRANSFORMS}: world_from_nerf is not a rigid 4x4 transform")
+            raise ValueError(f"{where}: world_from_nerf is not a rigid 4x4 transform")
         raw_frames = meta.get("frames") or []
         if not raw_frames:
-            raise ValueError(f"{root / TRANSFORMS}: no frames")
+            raise ValueError(f"{where}: no frames")
+        model = str(meta.get("camera_model", DEFAULT_MODEL))
+        camera_keys = ("w", "h") + INTRINSIC_KEYS + DISTORTION_KEYS
+        shared = {k: meta[k] for k in camera_keys if k in meta}
+        cameras = [{**shared, **{k: fr[k] for k in camera_keys if k in fr}} for fr in raw_frames]
+        lenses = [Lens.from_json(model, c, f"{where} frame {i}") for i, c in enumerate(cameras)]
+        intr = _scan_intrinsics(shared, cameras, lenses, where)
         frames = []
         for i, fr in enumerate(raw_frames):
-            for key in ("w", "h"):
-                if key in fr and int(fr[key]) != getattr(intr, "width" if key == "w" else "height"):
-                    raise ValueError(f"frame {i}: per-frame image size differs from the dataset's; "
-                                     "all images of a scan must have one size")
+            if (int(cameras[i]["w"]), int(cameras[i]["h"])) != (intr.width, intr.height):
+                raise ValueError(f"frame {i}: per-frame image size differs from the dataset's; "
+                                 "all images of a scan must have one size")
             X_nerf = np.asarray(fr.get("transform_matrix"), dtype=float)
             if X_nerf.shape == (3, 4):
                 X_nerf = np.vstack([X_nerf, [0, 0, 0, 1]])
@@ -191,42 +197,61 @@ class ScanDataset:
             if paths["file_path"] is None:
                 raise ValueError(f"frame {i}: no file_path")
             frames.append(Frame(paths["file_path"], X_WC, paths["depth_file_path"], paths["label_file_path"],
-                                paths["mask_path"]))
+                                paths["mask_path"], None if lenses[i].is_pinhole(intr) else lenses[i]))
         gt_path = root / GROUND_TRUTH
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
         return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt)
 
     def load_image(self, i: int) -> np.ndarray:
         """RGB image ``i`` as (H, W, 3) uint8."""
-        img = self._read(self.frames[i].image_path, cv2.IMREAD_COLOR, "image")
+        img = self._read(i, self.frames[i].image_path, cv2.IMREAD_COLOR, "image", cv2.INTER_LINEAR)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def load_depth(self, i: int) -> np.ndarray:
-        """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return."""
+        """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return.
+
+        16-bit PNGs or (as nerfstudio reads them too) ``.npy`` arrays, times ``depth_scale``."""
         if self.frames[i].depth_path is None:
             raise ValueError(f"scan {self.root} has no depth for frame {i}")
-        return self._read(self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth").astype(np.float32) * self.depth_scale
+        depth = self._read(i, self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth").astype(np.float32)
+        return np.nan_to_num(depth * self.depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
 
     def load_labels(self, i: int) -> np.ndarray:
         """Label image ``i`` as (H, W) int32 ids (see ``ground_truth['labels']``)."""
         if self.frames[i].label_path is None:
             raise ValueError(f"scan {self.root} has no label images")
-        return self._read(self.frames[i].label_path, cv2.IMREAD_UNCHANGED, "labels").astype(np.int32)
+        return self._read(i, self.frames[i].label_path, cv2.IMREAD_UNCHANGED, "labels").astype(np.int32)
 
     def load_mask(self, i: int) -> np.ndarray:
-        """(H, W) bool: True where pixel ``i`` supervises training (all True without a mask)."""
-        if self.frames[i].mask_path is None:
-            return np.ones((self.intrinsics.height, self.intrinsics.width), dtype=bool)
-        mask = self._read(self.frames[i].mask_path, cv2.IMREAD_GRAYSCALE, "mask")
-        return mask > 0
+        """(H, W) bool: True where pixel ``i`` supervises training (all True without a mask and a lens);
+        False where a resampled frame's (``Frame.lens``) rays leave its own image."""
+        frame = self.frames[i]
+        if frame.mask_path is None:
+            mask = np.ones((self.intrinsics.height, self.intrinsics.width), dtype=bool)
+        else:
+            mask = self._read(i, frame.mask_path, cv2.IMREAD_GRAYSCALE, "mask") > 0
+        if frame.lens is not None:
+            mask &= resampling_maps(frame.lens, self.intrinsics)[2]
+        return mask
 
-    def _read(self, path: Path, flags: int, what: str) -> np.ndarray:
-        """Reads one image file of this scan, checking it decodes and has the scan's size."""
-        img = cv2.imread(str(path), flags)
-        if img is None:
-            raise ValueError(f"cannot read {what} {path}")
+    def _read(self, i: int, path: Path, flags: int, what: str, interpolation: int = cv2.INTER_NEAREST) -> np.ndarray:
+        """Reads one file of frame ``i``, checks it decodes and has the scan's size, and resamples
+        it onto the scan's pinhole camera if the frame has its own lens."""
+        if path.suffix == ".npy":
+            try:
+                img = np.load(path, allow_pickle=False)
+                img = img.astype(np.float32) if np.issubdtype(img.dtype, np.floating) else img
+            except (OSError, ValueError) as e:
+                raise ValueError(f"cannot read {what} {path}: {e}") from e
+            if img.ndim != 2:
+                raise ValueError(f"{what} {path} holds an array of shape {img.shape}, not an (H, W) image")
+        else:
+            img = cv2.imread(str(path), flags)
+            if img is None:
+                raise ValueError(f"cannot read {what} {path}")
         self._check_size(img, path)
-        return img
+        lens = self.frames[i].lens
+        return img if lens is None else resample(img, lens, self.intrinsics, interpolation)
 
     def validate_images(self) -> None:
         """Reads every image once and fails with a clear message on a size mismatch."""
@@ -242,6 +267,21 @@ class ScanDataset:
         if (w, h) != (self.intrinsics.width, self.intrinsics.height):
             raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say "
                              f"{self.intrinsics.width}x{self.intrinsics.height}")
+
+
+def _scan_intrinsics(shared: dict[str, Any], cameras: list[dict[str, Any]], lenses: list[Lens],
+                     where: str) -> CameraIntrinsics:
+    """The scan's one pinhole camera: the file's intrinsics, or (given only per frame) their median."""
+    for i, camera in enumerate(cameras):
+        if "w" not in camera or "h" not in camera:
+            raise ValueError(f"{where} frame {i}: missing image size keys w, h (neither the frame nor the file "
+                             "gives them)")
+    if all(k in shared for k in INTRINSIC_KEYS):
+        fx, fy, cx, cy = (float(shared[k]) for k in INTRINSIC_KEYS)
+    else:
+        fx, fy, cx, cy = np.median([[lens.fx, lens.fy, lens.cx, lens.cy] for lens in lenses], axis=0)
+    return CameraIntrinsics(int(cameras[0]["w"]), int(cameras[0]["h"]), float(fx), float(fy), float(cx),
+                            float(cy))
 
 
 class ScanWriter:

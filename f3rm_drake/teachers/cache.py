@@ -55,7 +55,7 @@ def cache_dir(scan_dir: str | Path, teacher_name: str) -> Path:
 
 def content_digest(scan: ScanDataset, spec: TeacherSpec) -> str:
     """Hash of what ``spec`` reads from ``scan``: the RGB files, or for the
-    oracle the label images and their descriptions."""
+    oracle the label images and their descriptions, and any frame's lens."""
     intr = scan.intrinsics
     h = hashlib.sha256(f"{intr.width}x{intr.height}:{len(scan)}".encode())
     if spec.kind == "oracle":
@@ -68,6 +68,8 @@ def content_digest(scan: ScanDataset, spec: TeacherSpec) -> str:
         paths = [f.image_path for f in scan.frames]
     for p in paths:
         h.update(p.read_bytes())
+    if any(f.lens is not None for f in scan.frames):  # the frames' resampling onto the scan's camera
+        h.update(repr([(f.lens, scan.intrinsics) for f in scan.frames]).encode())
     return h.hexdigest()
 
 

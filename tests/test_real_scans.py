@@ -1,0 +1,236 @@
+"""nerfstudio datasets from real cameras: per-frame intrinsics, lens distortion, .npy depth, world_from_nerf.
+
+The scans of real cameras are made from the Drake-rendered ``tiny_scan`` by taking its
+pinhole images through a known lens; reading them back must give the pinhole images
+(and depth that back-projects where the scene is), and ignoring the lens must not.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from f3rm_drake.data.lens import Lens, resampling_maps
+from f3rm_drake.data.scan import CameraIntrinsics, ScanDataset
+from f3rm_drake.teachers.cache import content_digest
+from f3rm_drake.teachers.registry import get_spec
+
+BROWN = {"k1": -0.15, "k2": 0.05, "k3": 0.01, "p1": 0.002, "p2": -0.001}  # OPENCV, k4 = 0
+FISHEYE = {"k1": 0.05, "k2": -0.02, "k3": 0.004, "k4": -0.001}
+
+
+def _distorted_normalised(x, y, model, c):
+    """The lens model written out (OpenCV's radial-tangential and equidistant fisheye formulas)."""
+    if model == "OPENCV":
+        r2 = x * x + y * y
+        radial = 1 + c["k1"] * r2 + c["k2"] * r2 ** 2 + c["k3"] * r2 ** 3
+        return (x * radial + 2 * c["p1"] * x * y + c["p2"] * (r2 + 2 * x * x),
+                y * radial + c["p1"] * (r2 + 2 * y * y) + 2 * c["p2"] * x * y)
+    r = np.hypot(x, y)
+    theta = np.arctan(r)
+    theta_d = theta * (1 + c["k1"] * theta ** 2 + c["k2"] * theta ** 4 + c["k3"] * theta ** 6
+                       + c["k4"] * theta ** 8)
+    return x * theta_d / r, y * theta_d / r
+
+
+@pytest.mark.parametrize("model, coeffs", [("OPENCV", BROWN), ("OPENCV_FISHEYE", FISHEYE)])
+def test_resampling_maps_follow_the_lens_model_and_pixel_centres(model, coeffs):
+    pinhole = CameraIntrinsics(64, 48, 50.0, 52.0, 31.0, 25.0)
+    values = {"fl_x": 55.0, "fl_y": 54.0, "cx": 33.5, "cy": 22.0, **coeffs}
+    lens = Lens.from_json(model, values, "test")
+    map_x, map_y, inside = resampling_maps(lens, pinhole)
+    v, u = np.mgrid[0:48, 0:64]
+    x, y = (u + 0.5 - pinhole.cx) / pinhole.fx, (v + 0.5 - pinhole.cy) / pinhole.fy
+    xd, yd = _distorted_normalised(x, y, model, coeffs)
+    # the source pixel's centre-at-+0.5 coordinate, less 0.5: OpenCV's remap coordinate
+    np.testing.assert_allclose(map_x, values["fl_x"] * xd + values["cx"] - 0.5, atol=2e-3)
+    np.testing.assert_allclose(map_y, values["fl_y"] * yd + values["cy"] - 0.5, atol=2e-3)
+    assert inside.any() and inside[24, 32]
+
+
+def _through_lens(scan, out, model, coeffs, scale=1.04, shift=(2.5, -1.5), shared=False):
+    """A copy of ``scan`` whose files are taken through a lens (focal lengths x ``scale``, principal
+    point + ``shift``, ``coeffs``): per frame with the pinhole at the top, or (``shared``) for the file."""
+    shutil.copytree(scan, out)
+    ds = ScanDataset.load(scan)
+    pin = ds.intrinsics
+    values = {"fl_x": pin.fx * scale, "fl_y": pin.fy * scale, "cx": pin.cx + shift[0], "cy": pin.cy + shift[1],
+              **coeffs}
+    lens = Lens.from_json(model, values, "test")
+    # where each pixel of the lens's image lies in the pinhole image (OpenCV pixel centres)
+    v, u = np.mgrid[0:pin.height, 0:pin.width].astype(np.float64)
+    pts = np.stack([u, v], -1).reshape(-1, 1, 2)
+    K_lens, K_pin = lens.matrix(), pin.K.copy()
+    K_lens[:2, 2] -= 0.5
+    K_pin[:2, 2] -= 0.5
+    if model == "OPENCV_FISHEYE":
+        src = cv2.fisheye.undistortPoints(pts, K_lens, np.array([coeffs[k] for k in ("k1", "k2", "k3", "k4")]),
+                                          P=K_pin)
+    else:
+        src = cv2.undistortPoints(pts, K_lens, np.array([coeffs[k] for k in ("k1", "k2", "p1", "p2", "k3")]),
+                                  P=K_pin)
+    mx, my = (src.reshape(pin.height, pin.width, 2)[..., i].astype(np.float32) for i in (0, 1))
+    meta = json.loads((out / "transforms.json").read_text())
+    for fr in meta["frames"]:
+        for key, interp in (("file_path", cv2.INTER_LINEAR), ("depth_file_path", cv2.INTER_NEAREST),
+                            ("label_file_path", cv2.INTER_NEAREST), ("mask_path", cv2.INTER_NEAREST)):
+            img = cv2.imread(str(scan / fr[key]), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(out / fr[key]), cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT))
+        if not shared:
+            fr.update(values)
+    meta["camera_model"] = model
+    if shared:
+        meta.update(values)
+    (out / "transforms.json").write_text(json.dumps(meta))
+    return values
+
+
+@pytest.mark.parametrize("model, coeffs", [("OPENCV", BROWN), ("OPENCV_FISHEYE", FISHEYE)])
+def test_frames_of_a_real_lens_read_as_the_scans_pinhole_camera(tiny_scan, tmp_path, model, coeffs):
+    original = ScanDataset.load(tiny_scan)
+    _through_lens(tiny_scan, tmp_path / "lens", model, coeffs)
+    ds = ScanDataset.load(tmp_path / "lens")
+    assert ds.intrinsics == original.intrinsics and all(f.lens is not None for f in ds.frames)
+    # the same files, their lens ignored (the control: what reading them as pinhole images gives)
+    meta = json.loads((tmp_path / "lens" / "transforms.json").read_text())
+    meta["camera_model"] = "PINHOLE"
+    for fr in meta["frames"]:
+        for k in ("fl_x", "fl_y", "cx", "cy", *coeffs):
+            fr.pop(k)
+    shutil.copytree(tmp_path / "lens", tmp_path / "ignored")
+    (tmp_path / "ignored" / "transforms.json").write_text(json.dumps(meta))
+    ignored = ScanDataset.load(tmp_path / "ignored")
+    assert all(f.lens is None for f in ignored.frames)
+    errors, control, rgb_err, rgb_control, labels_agree, inside = [], [], [], [], [], []
+    for i in range(0, len(ds), 3):
+        mask = ds.load_mask(i) & original.load_mask(i)
+        inside.append(ds.load_mask(i).mean() / original.load_mask(i).mean())
+        d0, d = original.load_depth(i), ds.load_depth(i)
+        errors.append(np.abs(d - d0)[mask & (d0 > 0)])
+        control.append(np.abs(ignored.load_depth(i) - d0)[mask & (d0 > 0)])
+        rgb0 = original.load_image(i).astype(float)
+        rgb_err.append(np.abs(ds.load_image(i) - rgb0)[mask].mean())
+        rgb_control.append(np.abs(ignored.load_image(i) - rgb0)[mask].mean())
+        labels_agree.append((ds.load_labels(i) == original.load_labels(i))[mask].mean())
+    errors, control = np.concatenate(errors), np.concatenate(control)
+    assert np.median(errors) < 1e-3, np.median(errors)  # nearest-pixel depth: most pixels exact
+    assert np.median(control) > 3e-3 and np.median(control) > 10 * np.median(errors), np.median(control)
+    assert np.mean(rgb_err) < 0.5 * np.mean(rgb_control), (rgb_err, rgb_control)
+    assert min(labels_agree) > 0.97, labels_agree
+    assert 0.5 < min(inside) and min(inside) < 1.0  # rays that leave the lens's image are masked out
+    # the teachers' caches know the lens: the same files read another way are other features
+    spec = get_spec("clip-vit-b16")
+    assert content_digest(ds, spec) != content_digest(ignored, spec)
+
+
+def test_a_lens_given_for_the_whole_file_resamples_to_its_pinhole_part(tiny_scan, tmp_path):
+    original = ScanDataset.load(tiny_scan)
+    values = _through_lens(tiny_scan, tmp_path / "lens", "OPENCV", BROWN, shared=True)
+    ds = ScanDataset.load(tmp_path / "lens")
+    assert (ds.intrinsics.fx, ds.intrinsics.cx) == (values["fl_x"], values["cx"])
+    assert all(f.lens == ds.frames[0].lens is not None for f in ds.frames)
+    _write_transforms(tmp_path / "lens", lambda m: [m.pop(k) for k in BROWN])
+    ignored = ScanDataset.load(tmp_path / "lens")  # the same files as pinhole images
+    # depth back-projects where the pinhole scan sees the scene: re-projected into its views, the
+    # points lie at its depth
+    i = 4
+    errors = [_reprojection_depth_error(d, original, i) for d in (ds, ignored)]
+    assert np.median(errors[0]) < 1e-3 and np.median(errors[1]) > 3e-3, [np.median(e) for e in errors]
+
+
+def _reprojection_depth_error(ds, reference, i):
+    """|depth| differences of frame ``i``'s depth points of ``ds`` seen from ``reference``'s view ``i``."""
+    from f3rm_drake.data.scan import backproject_depth
+
+    pts, _ = backproject_depth(np.where(ds.load_mask(i), ds.load_depth(i), 0.0), ds.intrinsics, ds.frames[i].X_WC)
+    X_CW = np.linalg.inv(reference.frames[i].X_WC)
+    p_C = pts @ X_CW[:3, :3].T + X_CW[:3, 3]
+    intr = reference.intrinsics
+    u, v = intr.fx * p_C[:, 0] / p_C[:, 2] + intr.cx, intr.fy * p_C[:, 1] / p_C[:, 2] + intr.cy
+    seen = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    rows, cols = intr.pixel_index(u[seen], v[seen])
+    ref = np.where(reference.load_mask(i), reference.load_depth(i), 0.0)[rows, cols]
+    return np.abs(ref - p_C[seen, 2])[ref > 0]
+
+
+def _write_transforms(scan_dir, fn):
+    path = scan_dir / "transforms.json"
+    meta = json.loads(path.read_text())
+    fn(meta)
+    path.write_text(json.dumps(meta))
+
+
+def test_intrinsics_given_only_per_frame_and_bad_cameras(tiny_scan, tmp_path):
+    s = tmp_path / "per_frame"
+    shutil.copytree(tiny_scan, s)
+    original = ScanDataset.load(tiny_scan).intrinsics
+
+    def per_frame(meta):
+        for i, fr in enumerate(meta["frames"]):
+            fr.update({k: meta[k] + (0.5 * (i % 3) if k == "fl_x" else 0.0) for k in ("fl_x", "fl_y", "cx", "cy")})
+        for k in ("fl_x", "fl_y", "cx", "cy"):
+            meta.pop(k)
+
+    _write_transforms(s, per_frame)
+    ds = ScanDataset.load(s)
+    assert ds.intrinsics.fx == original.fx + 0.5 and ds.intrinsics.cy == original.cy  # the median camera
+    assert [f.lens is None for f in ds.frames[:3]] == [False, True, False]
+    assert ds.load_image(0).shape == (original.height, original.width, 3)
+    for edit, message in [
+        (lambda m: m.__setitem__("camera_model", "EQUIRECTANGULAR"), "EQUIRECTANGULAR.*not supported"),
+        (lambda m: m["frames"][2].pop("fl_y"), "frame 2: missing intrinsics key.*fl_y"),
+        (lambda m: m["frames"][1].update(k4=0.01), "frame 1: k4 .*undistort the images first"),
+        (lambda m: m["frames"][1].update(fl_x=-3.0), "frame 1: .*positive focal lengths"),
+        (lambda m: m.pop("w"), "frame 0: missing image size"),
+    ]:
+        bad = tmp_path / f"bad{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(s, bad)
+        _write_transforms(bad, edit)
+        with pytest.raises(ValueError, match=message):
+            ScanDataset.load(bad)
+
+
+def test_npy_depth_reads_as_png_depth_and_world_from_nerf_maps_to_the_robot_base(tiny_scan, tmp_path):
+    original = ScanDataset.load(tiny_scan)
+    s = tmp_path / "npy"
+    shutil.copytree(tiny_scan, s)
+    T = np.eye(4)  # any rigid map from the nerfstudio world to the robot base
+    c, sn = np.cos(0.7), np.sin(0.7)
+    T[:3, :3] = [[c, -sn, 0], [sn, c, 0], [0, 0, 1]]
+    T[:3, 3] = [0.3, -0.2, 0.05]
+
+    def edit(meta):
+        for i, fr in enumerate(meta["frames"]):
+            depth = original.load_depth(i)
+            depth[0, 0] = np.nan  # no return, as real sensors write it
+            np.save(s / f"depth/frame_{i:05d}.npy", depth)
+            fr["depth_file_path"] = f"depth/frame_{i:05d}.npy"
+            fr["transform_matrix"] = (np.linalg.inv(T) @ np.asarray(fr["transform_matrix"])).tolist()
+        meta["depth_unit_scale_factor"] = 1.0
+        meta["world_from_nerf"] = T.tolist()
+
+    _write_transforms(s, edit)
+    ds = ScanDataset.load(s)
+    for i in (0, 5):
+        expected = original.load_depth(i)
+        expected[0, 0] = 0.0
+        np.testing.assert_array_equal(ds.load_depth(i), expected)
+    np.testing.assert_allclose(ds.poses, original.poses, atol=1e-9)
+    np.save(s / "depth/frame_00002.npy", np.zeros((4, 4, 3)))
+    with pytest.raises(ValueError, match="frame_00002.npy holds an array of shape"):
+        ds.load_depth(2)
+
+
+def test_fusion_recovers_depth_of_a_scan_through_a_lens(tiny_scan, tmp_path):
+    from f3rm_drake.fields.fusion import FusionConfig
+    from f3rm_drake.fields.training import train_field
+
+    _through_lens(tiny_scan, tmp_path / "lens", "OPENCV", BROWN)
+    cfg = FusionConfig(steps=2)
+    field = train_field(tmp_path / "lens", "density", "fusion", config=cfg, progress=False)
+    # 1.6 mm, as on the pinhole scan; 9.9 mm when the same files are read as pinhole images
+    assert field.metrics["depth_error_median_m"] < 0.003, field.metrics
