@@ -43,6 +43,20 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def similarity_scale(X: np.ndarray, tol: float = 1e-4) -> float | None:
+    """``s`` when ``X`` is a finite 4x4 similarity transform (``s`` times a rotation, plus a
+    translation) with ``s > 0``, else None."""
+    X = np.asarray(X, dtype=float)
+    if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+        return None
+    s = float(np.cbrt(np.linalg.det(X[:3, :3])))
+    if s <= 0:
+        return None
+    rigid = X.copy()
+    rigid[:3, :3] /= s
+    return s if is_rigid_transform(rigid, tol) else None
+
+
 def is_rigid_transform(X: np.ndarray, tol: float = 1e-4) -> bool:
     """True when ``X`` is a finite 4x4 rigid transform (rotation + translation)."""
     X = np.asarray(X, dtype=float)

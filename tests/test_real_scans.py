@@ -194,13 +194,13 @@ def test_intrinsics_given_only_per_frame_and_bad_cameras(tiny_scan, tmp_path):
             ScanDataset.load(bad)
 
 
-def test_npy_depth_reads_as_png_depth_and_world_from_nerf_maps_to_the_robot_base(tiny_scan, tmp_path):
+def test_npy_depth_reads_as_png_depth_and_a_scaled_world_from_nerf_maps_to_the_robot_base(tiny_scan, tmp_path):
     original = ScanDataset.load(tiny_scan)
     s = tmp_path / "npy"
     shutil.copytree(tiny_scan, s)
-    T = np.eye(4)  # any rigid map from the nerfstudio world to the robot base
-    c, sn = np.cos(0.7), np.sin(0.7)
-    T[:3, :3] = [[c, -sn, 0], [sn, c, 0], [0, 0, 1]]
+    T = np.eye(4)  # a similarity from the poses' world (in its own units, as COLMAP's) to the robot base
+    c, sn, scale = np.cos(0.7), np.sin(0.7), 2.5
+    T[:3, :3] = scale * np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
     T[:3, 3] = [0.3, -0.2, 0.05]
 
     def edit(meta):
@@ -209,7 +209,9 @@ def test_npy_depth_reads_as_png_depth_and_world_from_nerf_maps_to_the_robot_base
             depth[0, 0] = np.nan  # no return, as real sensors write it
             np.save(s / f"depth/frame_{i:05d}.npy", depth)
             fr["depth_file_path"] = f"depth/frame_{i:05d}.npy"
-            fr["transform_matrix"] = (np.linalg.inv(T) @ np.asarray(fr["transform_matrix"])).tolist()
+            X_nerf = np.linalg.inv(T) @ np.asarray(fr["transform_matrix"])
+            X_nerf[:3, :3] *= scale  # a rigid camera pose, its position in the world's units
+            fr["transform_matrix"] = X_nerf.tolist()
         meta["depth_unit_scale_factor"] = 1.0
         meta["world_from_nerf"] = T.tolist()
 
@@ -220,6 +222,9 @@ def test_npy_depth_reads_as_png_depth_and_world_from_nerf_maps_to_the_robot_base
         expected[0, 0] = 0.0
         np.testing.assert_array_equal(ds.load_depth(i), expected)
     np.testing.assert_allclose(ds.poses, original.poses, atol=1e-9)
+    _write_transforms(s, lambda m: m["world_from_nerf"][0].__setitem__(1, 0.0))  # a shear
+    with pytest.raises(ValueError, match="world_from_nerf is not a 4x4 rigid or similarity"):
+        ScanDataset.load(s)
     np.save(s / "depth/frame_00002.npy", np.zeros((4, 4, 3)))
     with pytest.raises(ValueError, match="frame_00002.npy holds an array of shape"):
         ds.load_depth(2)
@@ -230,6 +235,8 @@ def test_fusion_recovers_depth_of_a_scan_through_a_lens(tiny_scan, tmp_path):
     from f3rm_drake.fields.training import train_field
 
     _through_lens(tiny_scan, tmp_path / "lens", "OPENCV", BROWN)
+    gt = json.loads((tiny_scan / "ground_truth.json").read_text())  # a real scan's: the workspace only
+    (tmp_path / "lens" / "ground_truth.json").write_text(json.dumps({"workspace": gt["workspace"]}))
     cfg = FusionConfig(steps=2)
     field = train_field(tmp_path / "lens", "density", "fusion", config=cfg, progress=False)
     # 1.6 mm, as on the pinhole scan; 9.9 mm when the same files are read as pinhole images

@@ -20,8 +20,9 @@ frame and a lens (``camera_model`` ``OPENCV`` with ``k1, k2, k3, p1, p2``, or ``
 with ``k1..k4``): such frames are resampled onto one pinhole camera when read (``data.lens``),
 and depth may be ``.npy`` arrays (as nerfstudio reads them). Extra keys:
 ``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``f3rm_drake_version``
-and ``world_from_nerf`` (4x4; maps the nerfstudio world to the robot base
-frame W; identity for simulated scans, supply it for real scans).
+and ``world_from_nerf`` (4x4, rigid or with a uniform scale, e.g. for COLMAP's units: maps the
+nerfstudio world of the poses to the robot base frame W, in metres; identity for simulated
+scans, supply it for real scans).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 
 from f3rm_drake.data.lens import (DEFAULT_MODEL, DISTORTION_KEYS, INTRINSIC_KEYS, Lens, resample,
                                   resampling_maps)
-from f3rm_drake.frames import is_rigid_transform, opencv_to_opengl, opengl_to_opencv
+from f3rm_drake.frames import is_rigid_transform, opencv_to_opengl, opengl_to_opencv, similarity_scale
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 
 FORMAT_VERSION = 1
@@ -162,8 +163,10 @@ class ScanDataset:
         meta = read_json(root / TRANSFORMS, "scan transforms file")
         where = str(root / TRANSFORMS)
         world_from_nerf = np.asarray(meta.get("world_from_nerf", np.eye(4)), dtype=float)
-        if not is_rigid_transform(world_from_nerf):
-            raise ValueError(f"{where}: world_from_nerf is not a rigid 4x4 transform")
+        nerf_scale = similarity_scale(world_from_nerf)  # metres per unit of the poses' world
+        if nerf_scale is None:
+            raise ValueError(f"{where}: world_from_nerf is not a 4x4 rigid or similarity transform "
+                             "(a positive scale times a rotation, plus a translation)")
         raw_frames = meta.get("frames") or []
         if not raw_frames:
             raise ValueError(f"{where}: no frames")
@@ -184,7 +187,9 @@ class ScanDataset:
             if not is_rigid_transform(X_nerf, tol=1e-3):
                 raise ValueError(f"frame {i} ({fr.get('file_path')}): transform_matrix is not a "
                                  "finite rigid 4x4 transform")
-            X_WC = opengl_to_opencv(world_from_nerf @ X_nerf)
+            X_W = world_from_nerf @ X_nerf
+            X_W[:3, :3] /= nerf_scale  # the camera's position is scaled, its axes stay unit
+            X_WC = opengl_to_opencv(X_W)
             paths = {}
             for key in ("file_path", "depth_file_path", "label_file_path", "mask_path"):
                 if fr.get(key) is None:
@@ -329,7 +334,8 @@ class ScanWriter:
         name = f"frame_{len(self._frames):05d}.png"
         entry: dict[str, Any] = {"file_path": f"images/{name}",
                                  "transform_matrix": opencv_to_opengl(X_WC).tolist()}
-        cv2.imwrite(str(self._tmp / "images" / name), cv2.cvtColor(np.ascontiguousarray(rgb[..., :3]), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(self._tmp / "images" / name),
+                    cv2.cvtColor(np.ascontiguousarray(rgb[..., :3]), cv2.COLOR_RGB2BGR))
         if depth_m is not None:
             d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
             d_mm = np.clip(np.round(d / DEPTH_SCALE), 0, 65535).astype(np.uint16)
