@@ -28,31 +28,44 @@ def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     assert "survived" in proc.stdout
 
 
-def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap(monkeypatch):
+def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
+    """In a fresh process: a heap that earlier tests left with large free chunks would serve the
+    allocations below without faults whatever the setting."""
+    script = textwrap.dedent("""
+        import json, os, resource
+        import torch
+        from f3rm_drake import heap
+
+        def faults_of_allocations():
+            # minor page faults of allocating, writing and freeing a 64 MB tensor 8 times
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(8):
+                torch.ones(16 * 2**20).sum()
+            return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+        faults = {"glibc": heap._LIBC is not None, "outside": faults_of_allocations()}
+        with heap.retained_heap():
+            with heap.retained_heap():  # nested: the outer one's span
+                pass
+            faults["inside"] = faults_of_allocations()
+        faults["after"] = faults_of_allocations()
+        os.environ["F3RM_DRAKE_RETAIN_HEAP"] = "0"  # turned off (memory over speed)
+        with heap.retained_heap():
+            faults["turned_off"] = faults_of_allocations()
+        print(json.dumps(faults))
+    """)
+    import json
     import resource
 
     import pytest
-    import torch
 
-    from f3rm_drake import heap
-
-    if heap._LIBC is None:
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    faults = json.loads(proc.stdout.strip().splitlines()[-1])
+    if not faults["glibc"]:
         pytest.skip("not glibc: retained_heap is a no-op")
-
-    def faults_of_allocations() -> int:
-        """Minor page faults of allocating, writing and freeing a 64 MB tensor 8 times."""
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        for _ in range(8):
-            torch.ones(16 * 2**20).sum()
-        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-
     pages = 64 * 2**20 // resource.getpagesize()
-    assert faults_of_allocations() > 6 * pages  # unmapped when freed: every allocation faults its pages in
-    with heap.retained_heap():
-        with heap.retained_heap():  # nested: the outer one's span
-            pass
-        assert faults_of_allocations() < 2 * pages  # the first allocation's pages are reused
-    assert faults_of_allocations() > 6 * pages  # glibc's defaults again
-    monkeypatch.setenv("F3RM_DRAKE_RETAIN_HEAP", "0")  # turned off (memory over speed)
-    with heap.retained_heap():
-        assert faults_of_allocations() > 6 * pages
+    assert faults["outside"] > 6 * pages, faults  # unmapped when freed: every allocation faults its pages in
+    assert faults["inside"] < 2 * pages, faults  # the first allocation's pages are reused
+    assert faults["after"] > 6 * pages, faults  # glibc's defaults again
+    assert faults["turned_off"] > 6 * pages, faults

@@ -241,3 +241,24 @@ def test_fusion_recovers_depth_of_a_scan_through_a_lens(tiny_scan, tmp_path):
     field = train_field(tmp_path / "lens", "density", "fusion", config=cfg, progress=False)
     # 1.6 mm, as on the pinhole scan; 9.9 mm when the same files are read as pinhole images
     assert field.metrics["depth_error_median_m"] < 0.003, field.metrics
+
+
+def test_a_scan_in_another_frame_or_depth_unit_fails_before_training(tiny_scan, tmp_path, monkeypatch):
+    import f3rm_drake.fields.training as training
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(training, "build_fusion_field", no_training)
+    below = tmp_path / "below"  # poses in a world whose origin is 5 m above the robot's: the views look away
+    shutil.copytree(tiny_scan, below)
+    T = np.eye(4)
+    T[2, 3] = -5.0
+    _write_transforms(below, lambda m: m.__setitem__("world_from_nerf", T.tolist()))
+    with pytest.raises(ValueError, match="no view of scan .* sees the field's box .*world_from_nerf"):
+        training.train_field(below, "density", "fusion", progress=False)
+    millimetres = tmp_path / "mm"  # 16-bit millimetres read as metres
+    shutil.copytree(tiny_scan, millimetres)
+    _write_transforms(millimetres, lambda m: m.__setitem__("depth_unit_scale_factor", 1.0))
+    with pytest.raises(ValueError, match=r"only 0.0 % of the depth points .* check depth_unit_scale_factor \(1.0"):
+        training.train_field(millimetres, "density", "fusion", progress=False)

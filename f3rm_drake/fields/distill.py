@@ -24,6 +24,9 @@ from f3rm_drake.fields.rendering import camera_rays, composite_weights, sample_r
 from f3rm_drake.heap import retained_heap
 from f3rm_drake.teachers.base import FeatureMaps
 
+#: Training loops read their loss back (progress bar) every this many steps: no GPU wait per step.
+READBACK_EVERY = 25
+
 
 @dataclasses.dataclass
 class RaySet:
@@ -306,8 +309,8 @@ def distill(params, terms: list[DistillTerm], steps: int, rays_per_batch: int, l
             loss.backward()
             opt.step()
             sched.step()
-            history.append(loss.detach())  # read back every 25 steps: no GPU wait per step
-            if step % 25 == 0 or step == steps - 1:
+            history.append(loss.detach())
+            if step % READBACK_EVERY == 0 or step == steps - 1:
                 bar.set_postfix(loss=f"{float(history[-1]):.4g}")
     finally:
         for t in tables:

@@ -23,7 +23,8 @@ from tqdm import tqdm
 from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
-from f3rm_drake.fields.distill import DistillTerm, distill, feature_rays, make_optimizer, surface_samples
+from f3rm_drake.fields.distill import (READBACK_EVERY, DistillTerm, distill, feature_rays, make_optimizer,
+                                      surface_samples)
 from f3rm_drake.fields.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
 from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
 from f3rm_drake.fields.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
@@ -324,7 +325,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         opt.step()
         if pose_opt is not None:
             pose_opt.step()
-        if step % 25 == 0 or step == steps - 1:  # read back now and then: no GPU wait per step
+        if step % READBACK_EVERY == 0 or step == steps - 1:
             psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
             bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}", samples=len(ray_idx) // len(o))
         if on_step is not None:

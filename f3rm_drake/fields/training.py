@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 
 from f3rm_drake.data.registration import register_views, rigid_fit
-from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.data.scan import ScanDataset, backproject_depth
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
 from f3rm_drake.fields.encodings import resolve_hash_backend
@@ -75,6 +76,48 @@ def validate_inputs(dataset: ScanDataset, kind: str, features: FeatureMaps | Non
     if features.features.shape[-1] != features.feature_dim:
         raise ValueError(f"teacher features have dimension {features.features.shape[-1]}, "
                          f"metadata says {features.feature_dim}")
+
+
+#: A scan whose unmasked depth points fall in the field's box less often than this is refused.
+MIN_DEPTH_IN_BOX = 0.02
+
+
+def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
+    """Fails before training when the scan cannot hold the field's box ``box`` (2, 3): no view
+    sees it, or (with depth) almost no depth point lies in it. A real scan's world frame
+    (``world_from_nerf``), depth units or workspace are then most likely wrong. Warns when
+    fewer than half of the views see the box."""
+    hint = ("the poses must be in the robot base frame W in metres (transforms.json `world_from_nerf` maps "
+            "them there), and the workspace is the paper's unless ground_truth.json gives one (docs/scan.md)")
+    axes = [np.linspace(lo, hi, 8) for lo, hi in zip(box[0], box[1])]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    intr = dataset.intrinsics
+    seeing = 0
+    for frame in dataset.frames:
+        X_CW = np.linalg.inv(frame.X_WC)
+        p_C = grid @ X_CW[:3, :3].T + X_CW[:3, 3]
+        z = np.maximum(p_C[:, 2], 1e-9)
+        u, v = intr.fx * p_C[:, 0] / z + intr.cx, intr.fy * p_C[:, 1] / z + intr.cy
+        seeing += bool(np.any((p_C[:, 2] > 0) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)))
+    box_text = np.array2string(np.asarray(box), precision=3, separator=", ").replace("\n", "")
+    if seeing == 0:
+        raise ValueError(f"no view of scan {dataset.root} sees the field's box {box_text}: {hint}")
+    if seeing < len(dataset) / 2:
+        warnings.warn(f"only {seeing} of the {len(dataset)} views of scan {dataset.root} see the field's box")
+    if not dataset.has_depth:
+        return
+    inside, depths = 0, []
+    for i, frame in enumerate(dataset.frames):
+        pts, _ = backproject_depth(np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0), intr, frame.X_WC,
+                                   stride=8)
+        inside += int(((pts >= box[0]) & (pts <= box[1])).all(1).sum())
+        depths.append(np.linalg.norm(pts - frame.X_WC[:3, 3], axis=1))
+    depths = np.concatenate(depths)
+    if depths.size and inside / depths.size < MIN_DEPTH_IN_BOX:
+        raise ValueError(f"only {100 * inside / depths.size:.1f} % of the depth points of scan {dataset.root} lie in "
+                         f"the field's box {box_text} (their median distance from the camera is "
+                         f"{np.median(depths):.3g} m): check depth_unit_scale_factor ({dataset.depth_scale} m per "
+                         f"unit); {hint}")
 
 
 def _resolve_teacher(scan_dir: Path, teacher: str | FeatureMaps) -> tuple[str, FeatureMaps | None]:
@@ -301,6 +344,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     validate_inputs(dataset, field, features)
     train, held = split_frames(len(dataset))
     box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
+    check_scan_sees_box(dataset, box)
     device = torch.device(device)
     t0 = time.perf_counter()
     if field == "fusion" and resume:
