@@ -10,6 +10,7 @@ import sys
 #: heavy dependency of one stage never slows the others' start-up).
 COMMANDS = {
     "scan": "scan",
+    "align": "align",
     "teachers": "teachers",
     "features": "features",
     "train": "train",

@@ -262,3 +262,45 @@ def test_a_scan_in_another_frame_or_depth_unit_fails_before_training(tiny_scan, 
     _write_transforms(millimetres, lambda m: m.__setitem__("depth_unit_scale_factor", 1.0))
     with pytest.raises(ValueError, match=r"only 0.0 % of the depth points .* check depth_unit_scale_factor \(1.0"):
         training.train_field(millimetres, "density", "fusion", progress=False)
+
+
+def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, capsys):
+    from f3rm_drake.cli import main
+    from f3rm_drake.data.scan import backproject_depth
+
+    original = ScanDataset.load(tiny_scan)
+    s = tmp_path / "moved"
+    shutil.copytree(tiny_scan, s)
+    unit = 0.4  # metres per unit of the moved poses
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    R0 = cv2.Rodrigues(axis * 2.0)[0]  # the poses' world is tilted, turned and shifted from W
+    t0 = np.array([1.5, -0.7, 2.0])
+
+    def move(meta):
+        for fr in meta["frames"]:
+            M = np.asarray(fr["transform_matrix"])
+            M[:3, :3], M[:3, 3] = R0 @ M[:3, :3], (R0 @ M[:3, 3] + t0) / unit
+            fr["transform_matrix"] = M.tolist()
+        meta.pop("world_from_nerf")
+
+    _write_transforms(s, move)
+    before = (s / "transforms.json").read_text()
+    assert main(["align", "--data", str(s), "--scale", str(unit), "--dry-run"]) == 0
+    assert (s / "transforms.json").read_text() == before
+    assert main(["align", "--data", str(s), "--scale", str(unit)]) == 0
+    assert "table plane" in capsys.readouterr().out
+    ds = ScanDataset.load(s)
+    # one rigid motion about z from the Drake world W to the aligned one
+    rel = [ds.frames[i].X_WC @ np.linalg.inv(original.frames[i].X_WC) for i in range(len(ds))]
+    assert max(np.abs(r - rel[0]).max() for r in rel) < 1e-6
+    assert np.degrees(np.arccos(np.clip(rel[0][2, 2], -1, 1))) < 0.5 and abs(rel[0][2, 3]) < 0.003, rel[0]
+    table, objects = [], []
+    for i in range(len(ds)):
+        labels = ds.load_labels(i)
+        for ids, out in ((labels == 50, table), (labels >= 100, objects)):
+            p, _ = backproject_depth(np.where(ids, ds.load_depth(i), 0.0), ds.intrinsics, ds.frames[i].X_WC)
+            out.append(p)
+    table, objects = np.concatenate(table), np.concatenate(objects)
+    assert abs(np.median(table[:, 2])) < 0.002 and objects[:, 2].min() > -0.005
+    assert np.all(ds.poses[:, 2, 3] > 0.2) and ds.poses[:, 0, 3].mean() > 0.45  # above, on the far side
+    assert np.linalg.norm(objects[:, :2].mean(0) - [0.45, 0.0]) < 0.05, objects[:, :2].mean(0)

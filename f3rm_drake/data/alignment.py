@@ -1,0 +1,113 @@
+"""A world frame for a real RGB-D scan whose poses are in a frame of their own (a phone's, COLMAP's).
+
+Fields, grasps and their workspace live in the robot base frame W: z up, the table top at
+z = 0, the workspace x 0.1..0.8, y -0.4..0.4 m. ``table_frame`` puts a scan there from its
+depth: the dominant plane of all views' depth points (Open3D RANSAC) is the table, its normal
+towards the cameras is z; the objects (points 1-35 cm above it, near their median) have their
+centroid placed at the workspace's centre; x points from them towards the mean camera, along
+the table (the Drake scans look back at the robot from the far side, +x), or along the scan's
+own x where the cameras are centred above the objects. ``write_world_from_nerf`` records the
+result in ``transforms.json`` (``world_from_nerf``), composed with what is there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from f3rm_drake.data.scan import TRANSFORMS, ScanDataset, backproject_depth
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, similarity_scale
+from f3rm_drake.io import atomic_write_json, read_json
+
+#: (m) points this far above the table plane, and no further, can be objects
+OBJECT_HEIGHTS = (0.01, 0.35)
+#: (m) objects lie within this horizontal distance of their median
+OBJECT_RADIUS = 0.5
+
+
+@dataclasses.dataclass
+class TableFrame:
+    """``world_from_scan``: the 4x4 similarity from the scan's current world to W (``scale`` metres per
+    unit of its poses); how well the table plane fits; where the objects and cameras are in W."""
+
+    world_from_scan: np.ndarray
+    scale: float
+    plane_inlier_fraction: float
+    plane_rms_m: float
+    object_points: int
+    camera_heights_m: tuple[float, float]  # min, max above the table
+
+    def summary(self) -> str:
+        return (f"table plane: {100 * self.plane_inlier_fraction:.0f} % of the depth points within 1 cm "
+                f"(RMS {1000 * self.plane_rms_m:.1f} mm); {self.object_points} object points; cameras "
+                f"{self.camera_heights_m[0]:.2f}-{self.camera_heights_m[1]:.2f} m above the table")
+
+
+def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel: float = 0.005,
+                seed: int = 0) -> TableFrame:
+    """The frame W of ``dataset`` from its depth (see the module docstring); ``scale``: metres per unit of
+    its poses (depth is metric through ``depth_unit_scale_factor``)."""
+    import open3d as o3d
+
+    if not dataset.has_depth:
+        raise ValueError(f"scan {dataset.root} has no depth for some frames: the table frame is found from depth")
+    if not scale > 0:
+        raise ValueError(f"scale must be positive (metres per unit of the poses), got {scale}")
+    centres = np.stack([f.X_WC[:3, 3] for f in dataset.frames]) * scale
+    pts = []
+    for i, frame in enumerate(dataset.frames):
+        X_WC = frame.X_WC.copy()
+        X_WC[:3, 3] *= scale
+        p, _ = backproject_depth(np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0), dataset.intrinsics,
+                                 X_WC, stride)
+        pts.append(p)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts))).voxel_down_sample(voxel)
+    pts = np.asarray(cloud.points)
+    if len(pts) < 100:
+        raise ValueError(f"scan {dataset.root} has only {len(pts)} depth points (after masks): too few for a table")
+    o3d.utility.random.seed(seed)
+    plane, inliers = cloud.segment_plane(0.01, 3, 1000)
+    n, d = np.asarray(plane[:3], dtype=float), float(plane[3])
+    norm = np.linalg.norm(n)
+    n, d = n / norm, d / norm
+    if np.median(centres @ n + d) < 0:  # the normal towards the cameras
+        n, d = -n, -d
+    height = pts @ n + d
+    above = pts[(height > OBJECT_HEIGHTS[0]) & (height < OBJECT_HEIGHTS[1])]
+    if len(above) > 0:
+        horizontal = lambda p: p - np.outer(p @ n, n)  # noqa: E731
+        above = above[np.linalg.norm(horizontal(above - np.median(above, 0)), axis=1) < OBJECT_RADIUS]
+    if len(above) < 20:
+        raise ValueError(f"no objects stand on the table plane found in scan {dataset.root} ({len(above)} points "
+                         f"{100 * OBJECT_HEIGHTS[0]:.0f}-{100 * OBJECT_HEIGHTS[1]:.0f} cm above it)")
+    centre = above.mean(0)
+    centre -= (centre @ n + d) * n  # on the table
+    x = np.mean(centres, 0) - centre
+    x -= (x @ n) * n
+    if np.linalg.norm(x) < 0.05:  # cameras centred above the objects: the scan's own x (or y) along the table
+        x = next(a - (a @ n) * n for a in np.eye(3) if np.linalg.norm(a - (a @ n) * n) > 0.5)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(n, x), n])  # rows: W's axes in the scan's (metric) frame
+    workspace_centre = np.array([(WORKSPACE_MIN[0] + WORKSPACE_MAX[0]) / 2, (WORKSPACE_MIN[1] + WORKSPACE_MAX[1]) / 2,
+                                 0.0])
+    T = np.eye(4)
+    T[:3, :3] = scale * R
+    T[:3, 3] = workspace_centre - R @ centre
+    heights = centres @ n + d
+    return TableFrame(T, scale, len(inliers) / len(pts), float(np.sqrt(np.mean(height[inliers] ** 2))), len(above),
+                      (float(heights.min()), float(heights.max())))
+
+
+def write_world_from_nerf(scan_dir: str | Path, world_from_scan: np.ndarray) -> np.ndarray:
+    """Composes ``world_from_scan`` onto the scan's ``world_from_nerf`` in ``transforms.json`` (rewritten
+    atomically, every other key kept); returns the new ``world_from_nerf``."""
+    path = Path(scan_dir) / TRANSFORMS
+    meta = read_json(path, "scan transforms file")
+    new = np.asarray(world_from_scan, dtype=float) @ np.asarray(meta.get("world_from_nerf", np.eye(4)), dtype=float)
+    if similarity_scale(new) is None:
+        raise ValueError(f"world_from_scan is not a similarity transform: {world_from_scan}")
+    meta["world_from_nerf"] = new.tolist()
+    atomic_write_json(path, meta)
+    return new
