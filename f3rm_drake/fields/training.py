@@ -18,7 +18,7 @@ from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
 from f3rm_drake.fields.encodings import resolve_hash_backend
 from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
-from f3rm_drake.fields.rendering import image_pixels
+from f3rm_drake.fields.rendering import OccupancyGrid, image_pixels, seen_cells
 from f3rm_drake.fields.scene import load_metrics
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.teachers.base import FeatureMaps
@@ -89,16 +89,11 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
     fewer than half of the views see the box."""
     hint = ("the poses must be in the robot base frame W in metres (transforms.json `world_from_nerf` maps "
             "them there), and the workspace is the paper's unless ground_truth.json gives one (docs/scan.md)")
-    axes = [np.linspace(lo, hi, 8) for lo, hi in zip(box[0], box[1])]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     intr = dataset.intrinsics
-    seeing = 0
-    for frame in dataset.frames:
-        X_CW = np.linalg.inv(frame.X_WC)
-        p_C = grid @ X_CW[:3, :3].T + X_CW[:3, 3]
-        z = np.maximum(p_C[:, 2], 1e-9)
-        u, v = intr.fx * p_C[:, 0] / z + intr.cx, intr.fy * p_C[:, 1] / z + intr.cy
-        seeing += bool(np.any((p_C[:, 2] > 0) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)))
+    cells = OccupancyGrid(torch.as_tensor(box, dtype=torch.float32), (8, 8, 8))
+    whole_image = [np.ones((intr.height, intr.width), dtype=bool)]
+    seeing = sum(bool(seen_cells(cells, frame.X_WC[None], intr, whole_image, near=0.0).any())
+                 for frame in dataset.frames)
     box_text = np.array2string(np.asarray(box), precision=3, separator=", ").replace("\n", "")
     if seeing == 0:
         raise ValueError(f"no view of scan {dataset.root} sees the field's box {box_text}: {hint}")
