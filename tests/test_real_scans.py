@@ -304,3 +304,17 @@ def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, 
     assert abs(np.median(table[:, 2])) < 0.002 and objects[:, 2].min() > -0.005
     assert np.all(ds.poses[:, 2, 3] > 0.2) and ds.poses[:, 0, 3].mean() > 0.45  # above, on the far side
     assert np.linalg.norm(objects[:, :2].mean(0) - [0.45, 0.0]) < 0.05, objects[:, :2].mean(0)
+
+
+def test_a_photo_with_an_exif_rotation_reads_as_stored(tiny_scan, tmp_path):
+    from PIL import Image
+
+    s = tmp_path / "jpeg"
+    shutil.copytree(tiny_scan, s)
+    rgb = ScanDataset.load(tiny_scan).load_image(1)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # orientation: shown turned 90 degrees (phones write it)
+    Image.fromarray(rgb).save(s / "images" / "frame_00001.jpg", exif=exif, quality=95)
+    _write_transforms(s, lambda m: m["frames"][1].__setitem__("file_path", "images/frame_00001.jpg"))
+    loaded = ScanDataset.load(s).load_image(1)
+    assert loaded.shape == rgb.shape and np.abs(loaded.astype(float) - rgb).mean() < 3.0

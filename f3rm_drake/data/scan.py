@@ -251,7 +251,7 @@ class ScanDataset:
             if img.ndim != 2:
                 raise ValueError(f"{what} {path} holds an array of shape {img.shape}, not an (H, W) image")
         else:
-            img = cv2.imread(str(path), flags)
+            img = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)  # as stored, as nerfstudio reads it
             if img is None:
                 raise ValueError(f"cannot read {what} {path}")
         self._check_size(img, path)
