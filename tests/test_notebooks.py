@@ -24,8 +24,8 @@ def notebook_env(tiny_scan, tmp_path_factory):
             os.environ[k] = v
 
 
-def test_the_four_walkthroughs_exist():
-    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
+def test_the_five_walkthroughs_exist():
+    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05"]
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from f3rm_drake.data.lens import Lens, resampling_maps
+from f3rm_drake.data.realistic import as_real_scan
 from f3rm_drake.data.scan import CameraIntrinsics, ScanDataset
 from f3rm_drake.teachers.cache import content_digest
 from f3rm_drake.teachers.registry import get_spec
@@ -53,39 +54,12 @@ def test_resampling_maps_follow_the_lens_model_and_pixel_centres(model, coeffs):
 
 
 def _through_lens(scan, out, model, coeffs, scale=1.04, shift=(2.5, -1.5), shared=False):
-    """A copy of ``scan`` whose files are taken through a lens (focal lengths x ``scale``, principal
-    point + ``shift``, ``coeffs``): per frame with the pinhole at the top, or (``shared``) for the file."""
-    shutil.copytree(scan, out)
-    ds = ScanDataset.load(scan)
-    pin = ds.intrinsics
+    """``as_real_scan`` with a lens of focal lengths x ``scale``, principal point + ``shift`` and ``coeffs``,
+    per frame (the pinhole kept for the file) or (``shared``) for the file; returns its nerfstudio keys."""
+    pin = ScanDataset.load(scan).intrinsics
     values = {"fl_x": pin.fx * scale, "fl_y": pin.fy * scale, "cx": pin.cx + shift[0], "cy": pin.cy + shift[1],
               **coeffs}
-    lens = Lens.from_json(model, values, "test")
-    # where each pixel of the lens's image lies in the pinhole image (OpenCV pixel centres)
-    v, u = np.mgrid[0:pin.height, 0:pin.width].astype(np.float64)
-    pts = np.stack([u, v], -1).reshape(-1, 1, 2)
-    K_lens, K_pin = lens.matrix(), pin.K.copy()
-    K_lens[:2, 2] -= 0.5
-    K_pin[:2, 2] -= 0.5
-    if model == "OPENCV_FISHEYE":
-        src = cv2.fisheye.undistortPoints(pts, K_lens, np.array([coeffs[k] for k in ("k1", "k2", "k3", "k4")]),
-                                          P=K_pin)
-    else:
-        src = cv2.undistortPoints(pts, K_lens, np.array([coeffs[k] for k in ("k1", "k2", "p1", "p2", "k3")]),
-                                  P=K_pin)
-    mx, my = (src.reshape(pin.height, pin.width, 2)[..., i].astype(np.float32) for i in (0, 1))
-    meta = json.loads((out / "transforms.json").read_text())
-    for fr in meta["frames"]:
-        for key, interp in (("file_path", cv2.INTER_LINEAR), ("depth_file_path", cv2.INTER_NEAREST),
-                            ("label_file_path", cv2.INTER_NEAREST), ("mask_path", cv2.INTER_NEAREST)):
-            img = cv2.imread(str(scan / fr[key]), cv2.IMREAD_UNCHANGED)
-            cv2.imwrite(str(out / fr[key]), cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT))
-        if not shared:
-            fr.update(values)
-    meta["camera_model"] = model
-    if shared:
-        meta.update(values)
-    (out / "transforms.json").write_text(json.dumps(meta))
+    as_real_scan(scan, out, model, values, per_frame=not shared)
     return values
 
 
@@ -270,20 +244,12 @@ def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, 
 
     original = ScanDataset.load(tiny_scan)
     s = tmp_path / "moved"
-    shutil.copytree(tiny_scan, s)
     unit = 0.4  # metres per unit of the moved poses
     axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
-    R0 = cv2.Rodrigues(axis * 2.0)[0]  # the poses' world is tilted, turned and shifted from W
-    t0 = np.array([1.5, -0.7, 2.0])
-
-    def move(meta):
-        for fr in meta["frames"]:
-            M = np.asarray(fr["transform_matrix"])
-            M[:3, :3], M[:3, 3] = R0 @ M[:3, :3], (R0 @ M[:3, 3] + t0) / unit
-            fr["transform_matrix"] = M.tolist()
-        meta.pop("world_from_nerf")
-
-    _write_transforms(s, move)
+    nerf_from_world = np.eye(4)  # the poses' world is tilted, turned, shifted and scaled from W
+    nerf_from_world[:3, :3] = cv2.Rodrigues(axis * 2.0)[0] / unit
+    nerf_from_world[:3, 3] = np.array([1.5, -0.7, 2.0]) / unit
+    as_real_scan(tiny_scan, s, nerf_from_world=nerf_from_world)
     before = (s / "transforms.json").read_text()
     assert main(["align", "--data", str(s), "--scale", str(unit), "--dry-run"]) == 0
     assert (s / "transforms.json").read_text() == before

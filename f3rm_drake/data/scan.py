@@ -42,6 +42,7 @@ from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 FORMAT_VERSION = 1
 TRANSFORMS = "transforms.json"
 GROUND_TRUTH = "ground_truth.json"
+FEATURES_DIR = "features"  # teacher feature caches (``teachers.cache``)
 DEPTH_SCALE = 0.001  # metres per unit in 16-bit depth PNGs
 
 

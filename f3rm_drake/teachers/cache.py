@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.data.scan import FEATURES_DIR, ScanDataset
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 from f3rm_drake.teachers.base import FeatureMaps
 from f3rm_drake.teachers.registry import TeacherSpec, get_spec, get_teacher
@@ -39,7 +39,6 @@ from f3rm_drake.teachers.weights import resolve_weights
 
 FORMAT = "f3rm-drake-features"
 VERSION = 1
-FEATURES_DIR = "features"
 FEATURES_FILE = "features.npy"
 META_FILE = "meta.json"
 
