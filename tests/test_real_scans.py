@@ -284,3 +284,18 @@ def test_a_photo_with_an_exif_rotation_reads_as_stored(tiny_scan, tmp_path):
     _write_transforms(s, lambda m: m["frames"][1].__setitem__("file_path", "images/frame_00001.jpg"))
     loaded = ScanDataset.load(s).load_image(1)
     assert loaded.shape == rgb.shape and np.abs(loaded.astype(float) - rgb).mean() < 3.0
+
+
+def test_depth_smaller_than_the_images_is_resized_to_them(tiny_scan, tmp_path):
+    original = ScanDataset.load(tiny_scan)
+    s = tmp_path / "lidar"
+    shutil.copytree(tiny_scan, s)
+    for i in (2, 5):  # a phone's LiDAR map: half the photo's size
+        png = s / "depth" / f"frame_{i:05d}.png"
+        cv2.imwrite(str(png), cv2.imread(str(png), cv2.IMREAD_UNCHANGED)[::2, ::2])
+    ds = ScanDataset.load(s)
+    expected = np.repeat(np.repeat(original.load_depth(2)[::2, ::2], 2, 0), 2, 1)
+    np.testing.assert_array_equal(ds.load_depth(2), expected)
+    cv2.imwrite(str(s / "depth" / "frame_00005.png"), np.zeros((45, 45), np.uint16))
+    with pytest.raises(ValueError, match=r"frame_00005.png is 45x45 .* same aspect ratio"):
+        ds.load_depth(5)

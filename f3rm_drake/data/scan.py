@@ -216,10 +216,12 @@ class ScanDataset:
     def load_depth(self, i: int) -> np.ndarray:
         """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return.
 
-        16-bit PNGs or (as nerfstudio reads them too) ``.npy`` arrays, times ``depth_scale``."""
+        16-bit PNGs or (as nerfstudio reads them too) ``.npy`` arrays, times ``depth_scale``; a smaller
+        map of the image's aspect ratio (a phone's LiDAR) is resized to it at the nearest pixel."""
         if self.frames[i].depth_path is None:
             raise ValueError(f"scan {self.root} has no depth for frame {i}")
-        depth = self._read(i, self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth").astype(np.float32)
+        depth = self._read(i, self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth",
+                           resizable=True).astype(np.float32)
         return np.nan_to_num(depth * self.depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
 
     def load_labels(self, i: int) -> np.ndarray:
@@ -240,9 +242,10 @@ class ScanDataset:
             mask &= resampling_maps(frame.lens, self.intrinsics)[2]
         return mask
 
-    def _read(self, i: int, path: Path, flags: int, what: str, interpolation: int = cv2.INTER_NEAREST) -> np.ndarray:
-        """Reads one file of frame ``i``, checks it decodes and has the scan's size, and resamples
-        it onto the scan's pinhole camera if the frame has its own lens."""
+    def _read(self, i: int, path: Path, flags: int, what: str, interpolation: int = cv2.INTER_NEAREST,
+              resizable: bool = False) -> np.ndarray:
+        """Reads one file of frame ``i``, checks it decodes and has the scan's size (or, ``resizable``,
+        its aspect ratio), and resamples it onto the scan's pinhole camera if the frame has its own lens."""
         if path.suffix == ".npy":
             try:
                 img = np.load(path, allow_pickle=False)
@@ -255,7 +258,7 @@ class ScanDataset:
             img = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)  # as stored, as nerfstudio reads it
             if img is None:
                 raise ValueError(f"cannot read {what} {path}")
-        self._check_size(img, path)
+        img = self._check_size(img, path, resizable)
         lens = self.frames[i].lens
         return img if lens is None else resample(img, lens, self.intrinsics, interpolation)
 
@@ -268,11 +271,17 @@ class ScanDataset:
             if self.frames[i].mask_path is not None:
                 self.load_mask(i)
 
-    def _check_size(self, img: np.ndarray, path: Path) -> None:
+    def _check_size(self, img: np.ndarray, path: Path, resizable: bool = False) -> np.ndarray:
+        """``img`` if it has the scan's size; a ``resizable`` one (depth: phones' LiDAR maps are smaller
+        than their photos) of the same aspect ratio resized to it at the nearest pixel, as nerfstudio does."""
         h, w = img.shape[:2]
-        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
-            raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say "
-                             f"{self.intrinsics.width}x{self.intrinsics.height}")
+        W, H = self.intrinsics.width, self.intrinsics.height
+        if (w, h) == (W, H):
+            return img
+        if resizable and abs(w / h - W / H) <= 0.01 * W / H:
+            return cv2.resize(img, (W, H), interpolation=cv2.INTER_NEAREST)
+        raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say {W}x{H}"
+                         + (" (depth may be smaller, with the same aspect ratio)" if resizable else ""))
 
 
 def _scan_intrinsics(shared: dict[str, Any], cameras: list[dict[str, Any]], lenses: list[Lens],
