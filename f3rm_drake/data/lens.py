@@ -19,10 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:  # scan.py imports this module
+    from f3rm_drake.data.scan import CameraIntrinsics
 
 PERSPECTIVE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 FISHEYE_MODEL = "OPENCV_FISHEYE"
@@ -65,8 +68,8 @@ class Lens:
                              "r^8 term has no OpenCV equivalent; undistort the images first")
         return cls(fx, fy, cx, cy, fisheye, coeffs)
 
-    def is_pinhole(self, intrinsics) -> bool:
-        """True when this lens is ``intrinsics`` (a ``CameraIntrinsics``) exactly: no resampling."""
+    def is_pinhole(self, intrinsics: CameraIntrinsics) -> bool:
+        """True when this lens is ``intrinsics`` exactly: no resampling."""
         return not any(self.distortion) and (self.fx, self.fy, self.cx, self.cy) == \
             (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
 
@@ -83,7 +86,7 @@ def _opencv_matrix(K: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def resampling_maps(lens: Lens, intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def resampling_maps(lens: Lens, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each pixel of the pinhole camera ``intrinsics``: where its ray meets ``lens``'s image.
 
     Returns ``(map_x, map_y, inside)``: float32 (H, W) source coordinates for ``cv2.remap``
@@ -102,7 +105,7 @@ def resampling_maps(lens: Lens, intrinsics) -> tuple[np.ndarray, np.ndarray, np.
     return map_x, map_y, inside
 
 
-def resample(image: np.ndarray, lens: Lens, intrinsics, interpolation: int) -> np.ndarray:
+def resample(image: np.ndarray, lens: Lens, intrinsics: CameraIntrinsics, interpolation: int) -> np.ndarray:
     """``image`` taken through ``lens`` as the pinhole camera ``intrinsics`` sees it (0 outside)."""
     map_x, map_y, _ = resampling_maps(lens, intrinsics)
     return cv2.remap(image, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

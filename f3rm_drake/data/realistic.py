@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from f3rm_drake.data.lens import Lens
-from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, ScanDataset
+from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, CameraIntrinsics, ScanDataset
 from f3rm_drake.frames import similarity_scale
 from f3rm_drake.io import atomic_directory, atomic_write_json
 
@@ -28,7 +28,7 @@ _FILES = (("file_path", cv2.INTER_LINEAR), ("depth_file_path", cv2.INTER_NEAREST
           ("label_file_path", cv2.INTER_NEAREST), ("mask_path", cv2.INTER_NEAREST))
 
 
-def lens_source_maps(lens: Lens, intrinsics) -> tuple[np.ndarray, np.ndarray]:
+def lens_source_maps(lens: Lens, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """For each pixel of ``lens``'s image: where its ray meets the pinhole camera ``intrinsics``'s
     image (float32 (H, W) maps for ``cv2.remap``, OpenCV pixel centres): the inverse of
     ``lens.resampling_maps``, by OpenCV's iterative ``undistortPoints``."""
