@@ -425,14 +425,14 @@ def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
     return list(recorder.captures)
 
 
-def view_points(capture: Capture, intrinsics: CameraIntrinsics,
-                max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+def view_points(capture: Capture, intrinsics: CameraIntrinsics, max_points: int = 20000,
+                crop: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """About ``max_points`` coloured world points (xyz (M, 3), rgb (M, 3) uint8)
-    from one view's depth, cropped to the workspace +- 10 cm."""
+    from one view's depth, cropped to the workspace +- 10 cm (unless not ``crop``)."""
     stride = max(1, int(np.ceil(np.sqrt(intrinsics.width * intrinsics.height / max_points))))
-    lo, hi = WORKSPACE_MIN - 0.1, WORKSPACE_MAX + 0.1
     pts, uv = backproject_depth(capture.depth, intrinsics, capture.X_WC, stride)
-    keep = np.all((pts >= lo) & (pts <= hi), axis=1)
+    keep = np.all((pts >= WORKSPACE_MIN - 0.1) & (pts <= WORKSPACE_MAX + 0.1), axis=1) if crop else \
+        np.ones(len(pts), dtype=bool)
     return pts[keep], capture.rgb[uv[keep, 1], uv[keep, 0]]
 
 
@@ -447,8 +447,14 @@ def fuse_points(xyz: list[np.ndarray], rgb: list[np.ndarray], voxel: float = 0.0
 
 
 def show_scan_in_meshcat(meshcat: Meshcat, X_WC: np.ndarray, intrinsics: CameraIntrinsics,
-                         xyz: np.ndarray, rgb: np.ndarray, frustum_depth: float = 0.06) -> None:
-    """Draws the camera frustums and the fused point cloud."""
+                         xyz: np.ndarray, rgb: np.ndarray, box: np.ndarray, frustum_depth: float = 0.06) -> None:
+    """Draws the camera frustums, the fused point cloud and the (2, 3) ``box`` (``scan/box``: the
+    workspace or the field's box, where the scene should be)."""
+    lo, hi = np.asarray(box, dtype=float)
+    corners = np.array([[(hi if c >> k & 1 else lo)[k] for k in range(3)] for c in range(8)])
+    edges = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
+    meshcat.SetLineSegments("scan/box", corners[[a for a, _ in edges]].T, corners[[b for _, b in edges]].T, 2.0,
+                            Rgba(0.1, 0.4, 0.9, 1))
     w, h = intrinsics.width, intrinsics.height
     corners_px = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=float)
     corners_C = np.stack([(corners_px[:, 0] - intrinsics.cx) / intrinsics.fx,
@@ -522,6 +528,7 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
         writer.ground_truth = ground_truth
     if meshcat is not None:
         xyz, rgb = fuse_points([p[0] for p in points], [p[1] for p in points])
-        show_scan_in_meshcat(meshcat, np.stack(X_true) @ X_CN, intrinsics, xyz, rgb)
+        show_scan_in_meshcat(meshcat, np.stack(X_true) @ X_CN, intrinsics, xyz, rgb,
+                             np.stack([WORKSPACE_MIN, WORKSPACE_MAX]))
         atomic_write_bytes(html, meshcat.StaticHtml().encode())
     return out

@@ -299,3 +299,15 @@ def test_depth_smaller_than_the_images_is_resized_to_them(tiny_scan, tmp_path):
     cv2.imwrite(str(s / "depth" / "frame_00005.png"), np.zeros((45, 45), np.uint16))
     with pytest.raises(ValueError, match=r"frame_00005.png is 45x45 .* same aspect ratio"):
         ds.load_depth(5)
+
+
+def test_view_draws_a_scans_points_and_box(tiny_scan, tmp_path, capsys):
+    from f3rm_drake.cli import main
+
+    html = tmp_path / "scan.html"
+    assert main(["view", "--scan", str(tiny_scan), "--html", str(html)]) == 0
+    out = capsys.readouterr().out
+    assert html.stat().st_size > 100_000 and "meshcat" in html.read_text()[:5000].lower()
+    assert int(out.split()[0]) > 10_000, out  # the fused depth points of its 12 views
+    assert main(["view", "--scan", str(tiny_scan), "--html", str(html), "--query", "a mug"]) == 2
+    assert "--query needs --scene" in capsys.readouterr().err

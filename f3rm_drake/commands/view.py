@@ -8,11 +8,14 @@ from pathlib import Path
 import numpy as np
 
 HELP = ("Write a self-contained Meshcat page of a scene directory: the field's surface points coloured by "
-        "RGB, by a PCA of the features, and by similarity to a text query (teachers with text).")
+        "RGB, by a PCA of the features, and by similarity to a text query (teachers with text); or of a scan "
+        "(--scan): its depth points, cameras and the field's box, to check a real scan's world frame.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", required=True, type=Path, help="scene directory (from `f3rm-drake train`)")
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--scene", type=Path, help="scene directory (from `f3rm-drake train`)")
+    what.add_argument("--scan", type=Path, help="scan directory with depth: its points, cameras and the field's box")
     parser.add_argument("--html", required=True, type=Path, help="HTML file to write")
     parser.add_argument("--query", default=None, help="text query for a similarity heatmap")
     parser.add_argument("--voxel", type=float, default=0.0075, help="point spacing (m)")
@@ -28,7 +31,40 @@ def _cloud(meshcat, path: str, xyz: np.ndarray, rgb01: np.ndarray, point_size: f
     meshcat.SetObject(path, cloud, point_size=point_size)
 
 
+def _write(meshcat, html: Path) -> None:
+    from f3rm_drake.io import atomic_write_bytes
+
+    html.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(html, meshcat.StaticHtml().encode())
+
+
+def _scan_page(args: argparse.Namespace) -> int:
+    """The scan's depth points (uncropped: a wrong world frame shows), cameras and field box in W."""
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    from f3rm_drake.data.scan import ScanDataset
+    from f3rm_drake.fields.training import field_bounds
+    from f3rm_drake.systems.scan import Capture, fuse_points, show_scan_in_meshcat, view_points
+
+    if args.query:
+        raise ValueError("--query needs --scene (a trained field), not --scan")
+    ds = ScanDataset.load(args.scan)
+    if not ds.has_depth:
+        raise ValueError(f"scan {args.scan} has no depth for some frames: --scan shows depth points")
+    views = [view_points(Capture(ds.load_image(i), np.where(ds.load_mask(i), ds.load_depth(i), 0.0), None,
+                                 ds.poses[i], 0.0), ds.intrinsics, crop=False) for i in range(len(ds))]
+    xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=args.voxel)
+    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+    show_scan_in_meshcat(meshcat, ds.poses, ds.intrinsics, xyz, rgb, field_bounds(ds))
+    _write(meshcat, args.html)
+    print(f"{len(xyz)} points of {len(ds)} views; page written to {args.html} (scan/box: the field's box in W; "
+          "the grid is the table plane z = 0)")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.scan is not None:
+        return _scan_page(args)
     from f3rm_drake.fields import load_field
     from f3rm_drake.fields.visualize import batched, heatmap_colors, pca_colors, similarity, surface_points
 
@@ -53,10 +89,7 @@ def run(args: argparse.Namespace) -> int:
         q = text_encoder([args.query])[0]
         _cloud(meshcat, "field/similarity", xyz, heatmap_colors(similarity(feats, q)), args.voxel)
         meshcat.SetProperty("field/rgb", "visible", False)
-    args.html.parent.mkdir(parents=True, exist_ok=True)
-    from f3rm_drake.io import atomic_write_bytes
-
-    atomic_write_bytes(args.html, meshcat.StaticHtml().encode())
+    _write(meshcat, args.html)
     print(f"{len(xyz)} points; page written to {args.html} (toggle field/rgb, feature_pca"
           f"{', similarity' if text_encoder else ''} in the Meshcat controls)")
     return 0
