@@ -77,8 +77,8 @@ def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel
     height = pts @ n + d
     above = pts[(height > OBJECT_HEIGHTS[0]) & (height < OBJECT_HEIGHTS[1])]
     if len(above) > 0:
-        horizontal = lambda p: p - np.outer(p @ n, n)  # noqa: E731
-        above = above[np.linalg.norm(horizontal(above - np.median(above, 0)), axis=1) < OBJECT_RADIUS]
+        offsets = above - np.median(above, 0)
+        above = above[np.linalg.norm(offsets - np.outer(offsets @ n, n), axis=1) < OBJECT_RADIUS]  # horizontally
     if len(above) < 20:
         raise ValueError(f"no objects stand on the table plane found in scan {dataset.root} ({len(above)} points "
                          f"{100 * OBJECT_HEIGHTS[0]:.0f}-{100 * OBJECT_HEIGHTS[1]:.0f} cm above it)")
@@ -90,8 +90,7 @@ def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel
         x = next(a - (a @ n) * n for a in np.eye(3) if np.linalg.norm(a - (a @ n) * n) > 0.5)
     x /= np.linalg.norm(x)
     R = np.stack([x, np.cross(n, x), n])  # rows: W's axes in the scan's (metric) frame
-    workspace_centre = np.array([(WORKSPACE_MIN[0] + WORKSPACE_MAX[0]) / 2, (WORKSPACE_MIN[1] + WORKSPACE_MAX[1]) / 2,
-                                 0.0])
+    workspace_centre = np.r_[(WORKSPACE_MIN[:2] + WORKSPACE_MAX[:2]) / 2, 0.0]
     T = np.eye(4)
     T[:3, :3] = scale * R
     T[:3, 3] = workspace_centre - R @ centre
