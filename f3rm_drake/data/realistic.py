@@ -20,7 +20,7 @@ import numpy as np
 
 from f3rm_drake.data.lens import Lens
 from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, CameraIntrinsics, ScanDataset
-from f3rm_drake.frames import similarity_scale
+from f3rm_drake.frames import opencv_to_opengl, similarity_scale
 from f3rm_drake.io import atomic_directory, atomic_write_json
 
 #: (transforms.json key, interpolation) of the files a lens resamples
@@ -71,6 +71,8 @@ def as_real_scan(scan_dir: str | Path, out: str | Path, model: str = "OPENCV",
                 for key, interpolation in _FILES:
                     if fr.get(key):
                         img = cv2.imread(str(scan_dir / fr[key]), cv2.IMREAD_UNCHANGED)
+                        if img is None:
+                            raise ValueError(f"as_real_scan reads image files; cannot read {scan_dir / fr[key]}")
                         cv2.imwrite(str(tmp / fr[key]), cv2.remap(img, *maps, interpolation,
                                                                   borderMode=cv2.BORDER_CONSTANT))
                 if per_frame:
@@ -78,8 +80,8 @@ def as_real_scan(scan_dir: str | Path, out: str | Path, model: str = "OPENCV",
             meta["camera_model"] = model
             if not per_frame:
                 meta.update(lens_values)
-        for fr in meta["frames"]:
-            M = S @ np.asarray(fr["transform_matrix"], dtype=float)
+        for fr, frame in zip(meta["frames"], dataset.frames):  # from the poses in W
+            M = S @ opencv_to_opengl(frame.X_WC)
             M[:3, :3] /= scale  # a rigid camera pose, its position in the new world's units
             fr["transform_matrix"] = M.tolist()
         meta.pop("world_from_nerf", None)
