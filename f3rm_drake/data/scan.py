@@ -33,6 +33,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from f3rm_drake.data.lens import (DEFAULT_MODEL, DISTORTION_KEYS, INTRINSIC_KEYS, Lens, resample,
                                   resampling_maps)
@@ -262,9 +263,9 @@ class ScanDataset:
         lens = self.frames[i].lens
         return img if lens is None else resample(img, lens, self.intrinsics, interpolation)
 
-    def validate_images(self) -> None:
+    def validate_images(self, progress: bool = False) -> None:
         """Reads every image once and fails with a clear message on a size mismatch."""
-        for i in range(len(self)):
+        for i in tqdm(range(len(self)), desc="checking scan", disable=not progress, leave=False):
             self.load_image(i)
             if self.frames[i].depth_path is not None:
                 self.load_depth(i)

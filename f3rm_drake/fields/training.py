@@ -56,14 +56,14 @@ def field_bounds(dataset: ScanDataset) -> np.ndarray:
     return b
 
 
-def validate_inputs(dataset: ScanDataset, kind: str, features: FeatureMaps | None) -> None:
+def validate_inputs(dataset: ScanDataset, kind: str, features: FeatureMaps | None, progress: bool = False) -> None:
     """Fails with a clear message on inputs training cannot use (before any training)."""
     if kind not in FIELD_KINDS:
         raise ValueError(f"unknown field kind {kind!r}; choose one of {', '.join(FIELD_KINDS)}")
     if kind == "fusion" and not dataset.has_depth:
         raise ValueError(f"the fusion field needs depth images but scan {dataset.root} has none for some frames; "
                          "use --field nerf for RGB-only scans")
-    dataset.validate_images()
+    dataset.validate_images(progress)
     if features is None:
         return
     w, h = dataset.intrinsics.width, dataset.intrinsics.height
@@ -336,7 +336,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     scan_dir = Path(scan_dir)
     dataset = ScanDataset.load(scan_dir)
     teacher_name, features = _resolve_teacher(scan_dir, teacher)
-    validate_inputs(dataset, field, features)
+    validate_inputs(dataset, field, features, progress)
     train, held = split_frames(len(dataset))
     box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
     check_scan_sees_box(dataset, box)
