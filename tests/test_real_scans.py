@@ -240,9 +240,11 @@ def test_a_scan_in_another_frame_or_depth_unit_fails_before_training(tiny_scan, 
 
 def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, capsys):
     from f3rm_drake.cli import main
+    from f3rm_drake.data.alignment import pose_scale
     from f3rm_drake.data.scan import backproject_depth
 
     original = ScanDataset.load(tiny_scan)
+    assert pose_scale(original) == pytest.approx(1.0, rel=0.01)
     s = tmp_path / "moved"
     unit = 0.4  # metres per unit of the moved poses
     axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
@@ -251,14 +253,17 @@ def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, 
     nerf_from_world[:3, 3] = np.array([1.5, -0.7, 2.0]) / unit
     as_real_scan(tiny_scan, s, nerf_from_world=nerf_from_world)
     before = (s / "transforms.json").read_text()
-    assert main(["align", "--data", str(s), "--scale", str(unit), "--dry-run"]) == 0
+    assert main(["align", "--data", str(s), "--dry-run"]) == 0  # as if the poses were metric
     assert (s / "transforms.json").read_text() == before
-    assert main(["align", "--data", str(s), "--scale", str(unit)]) == 0
-    assert "table plane" in capsys.readouterr().out
+    assert "warning: --scale 1 differs" in capsys.readouterr().out
+    assert pose_scale(ScanDataset.load(s)) == pytest.approx(unit, rel=0.01)
+    assert main(["align", "--data", str(s), "--scale", "auto"]) == 0
+    out = capsys.readouterr().out
+    assert "table plane" in out and "warning" not in out
     ds = ScanDataset.load(s)
-    # one rigid motion about z from the Drake world W to the aligned one
+    # one rigid motion about z from the Drake world W to the aligned one (to the estimated scale's 0.1 %)
     rel = [ds.frames[i].X_WC @ np.linalg.inv(original.frames[i].X_WC) for i in range(len(ds))]
-    assert max(np.abs(r - rel[0]).max() for r in rel) < 1e-6
+    assert max(np.abs(r - rel[0]).max() for r in rel) < 2e-3
     assert np.degrees(np.arccos(np.clip(rel[0][2, 2], -1, 1))) < 0.5 and abs(rel[0][2, 3]) < 0.003, rel[0]
     table, objects = [], []
     for i in range(len(ds)):

@@ -3,25 +3,43 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 HELP = ("find a world frame for a real RGB-D scan from its depth (z up from the table plane, the objects at "
         "the workspace centre) and write it as world_from_nerf in its transforms.json")
 
 
+def _scale(text: str) -> str | float:
+    if text == "auto":
+        return text
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"the scale must be positive or 'auto', not {text}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="scan directory (nerfstudio transforms.json with depth)")
-    parser.add_argument("--scale", type=float, default=1.0,
-                        help="metres per unit of the poses (1 for metric poses, e.g. a phone's; COLMAP's need one)")
+    parser.add_argument("--scale", type=_scale, default=1.0,
+                        help="metres per unit of the poses: 1 for metric poses (a phone's), a number, or 'auto' "
+                             "(from the depth, e.g. for COLMAP's poses); the depth's estimate is printed either way")
     parser.add_argument("--dry-run", action="store_true", help="print the frame, write nothing")
 
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from f3rm_drake.data.alignment import table_frame, write_world_from_nerf
+    from f3rm_drake.data.alignment import pose_scale, table_frame, write_world_from_nerf
     from f3rm_drake.data.scan import ScanDataset
 
-    frame = table_frame(ScanDataset.load(args.data), scale=args.scale)
+    dataset = ScanDataset.load(args.data)
+    estimate = pose_scale(dataset)
+    scale = estimate if args.scale == "auto" else args.scale
+    print(f"the depth puts the poses at {estimate:.4g} m per unit")
+    if abs(math.log(estimate / scale)) > math.log(1.05):
+        print(f"warning: --scale {scale:g} differs from that; pass --scale auto or --scale {estimate:.4g} if the "
+              "poses are not metric")
+    frame = table_frame(dataset, scale=scale)
     print(frame.summary())
     if args.dry_run:
         print("world_from_scan (not written):\n" + np.array2string(frame.world_from_scan, precision=4))

@@ -99,6 +99,47 @@ def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel
                       (float(heights.min()), float(heights.max())))
 
 
+def pose_scale(dataset: ScanDataset, stride: int = 8, pairs: int = 12) -> float:
+    """Metres per unit of the scan's poses, from its (metric) depth: the scale at which each view's depth
+    points, moved into its nearest camera's view, land where that view's depth says (the median depth
+    disagreement, minimised over a log-spaced search, then refined by golden sections)."""
+    if not dataset.has_depth:
+        raise ValueError(f"scan {dataset.root} has no depth for some frames: the pose scale is found from depth")
+    intr, poses = dataset.intrinsics, dataset.poses
+    centres = poses[:, :3, 3]
+    order = np.argsort(np.linalg.norm(centres[:, None] - centres[None], axis=-1), axis=1)  # scale-free
+    views = np.linspace(0, len(dataset) - 1, min(pairs, len(dataset))).round().astype(int)
+    depth = {i: np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0) for i in set(views) | set(order[views, 1])}
+    clouds = {i: backproject_depth(depth[i], intr, np.eye(4), stride)[0] for i in views}
+
+    def disagreement(scale: float) -> float:
+        errors = []
+        for i in views:
+            j = order[i, 1]
+            X_ji = np.linalg.inv(poses[j]) @ poses[i]
+            p = clouds[i] @ X_ji[:3, :3].T + scale * X_ji[:3, 3]
+            z = np.maximum(p[:, 2], 1e-9)
+            u, v = intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy
+            seen = (p[:, 2] > 0) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+            rows, cols = intr.pixel_index(u[seen], v[seen])
+            d = depth[j][rows, cols]
+            if seen.sum() < 0.3 * len(p):  # mostly out of view: no evidence for this scale
+                return np.inf
+            errors.append(np.abs(d - p[seen, 2])[d > 0])
+        return float(np.median(np.concatenate(errors))) if errors else np.inf
+
+    logs = np.linspace(-3, 3, 61)  # 1 mm .. 1 km per unit
+    costs = [disagreement(10 ** x) for x in logs]
+    if not np.isfinite(min(costs)):
+        raise ValueError(f"no pose scale makes the views of scan {dataset.root} agree with their depth")
+    lo, hi = logs[max(np.argmin(costs) - 1, 0)], logs[min(np.argmin(costs) + 1, len(logs) - 1)]
+    golden = (np.sqrt(5) - 1) / 2
+    for _ in range(30):
+        a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
+        lo, hi = (lo, b) if disagreement(10 ** a) <= disagreement(10 ** b) else (a, hi)
+    return float(10 ** ((lo + hi) / 2))
+
+
 def write_world_from_nerf(scan_dir: str | Path, world_from_scan: np.ndarray) -> np.ndarray:
     """Composes ``world_from_scan`` onto the scan's ``world_from_nerf`` in ``transforms.json`` (rewritten
     atomically, every other key kept); returns the new ``world_from_nerf``."""
