@@ -130,8 +130,11 @@ def pose_scale(dataset: ScanDataset, stride: int = 8, pairs: int = 12) -> float:
 
     logs = np.linspace(-3, 3, 61)  # 1 mm .. 1 km per unit
     costs = [disagreement(10 ** x) for x in logs]
-    if not np.isfinite(min(costs)):
+    finite = [c for c in costs if np.isfinite(c)]
+    if not finite:
         raise ValueError(f"no pose scale makes the views of scan {dataset.root} agree with their depth")
+    if max(finite) - min(finite) < 1e-6:
+        raise ValueError(f"the views of scan {dataset.root} are too close together to tell the scale of its poses")
     lo, hi = logs[max(np.argmin(costs) - 1, 0)], logs[min(np.argmin(costs) + 1, len(logs) - 1)]
     golden = (np.sqrt(5) - 1) / 2
     for _ in range(30):
