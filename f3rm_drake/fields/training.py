@@ -88,7 +88,8 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
     (``world_from_nerf``), depth units or workspace are then most likely wrong. Warns when
     fewer than half of the views see the box."""
     hint = ("the poses must be in the robot base frame W in metres (transforms.json `world_from_nerf` maps "
-            "them there), and the workspace is the paper's unless ground_truth.json gives one (docs/scan.md)")
+            "them there; `f3rm-drake align --data DIR --scale auto` finds one from the depth), and the workspace "
+            "is the paper's unless ground_truth.json gives one (docs/scan.md)")
     intr = dataset.intrinsics
     cells = OccupancyGrid(torch.as_tensor(box, dtype=torch.float32), (8, 8, 8))
     whole_image = [np.ones((intr.height, intr.width), dtype=bool)]
