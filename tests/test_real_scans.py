@@ -1,8 +1,9 @@
-"""nerfstudio datasets from real cameras: per-frame intrinsics, lens distortion, .npy depth, world_from_nerf.
+"""nerfstudio datasets from real cameras: per-frame intrinsics, lens distortion, .npy, smaller and EXIF-rotated
+files, a scaled world_from_nerf, the check that a scan sees the field's box, ``align`` and ``view --scan``.
 
-The scans of real cameras are made from the Drake-rendered ``tiny_scan`` by taking its
-pinhole images through a known lens; reading them back must give the pinhole images
-(and depth that back-projects where the scene is), and ignoring the lens must not.
+The scans of real cameras are made from the Drake-rendered ``tiny_scan`` (``data.realistic.as_real_scan``)
+by taking its pinhole images through a known lens, or its poses into another world; reading them back must
+give the pinhole images (and depth that back-projects where the scene is), and ignoring the lens must not.
 """
 
 from __future__ import annotations
