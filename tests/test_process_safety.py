@@ -28,11 +28,11 @@ def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     assert "survived" in proc.stdout
 
 
-def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
-    """In a fresh process: a heap that earlier tests left with large free chunks would serve the
-    allocations below without faults whatever the setting."""
+def test_freed_training_memory_stays_in_the_process_inside_retained_heap():
+    """In a fresh process (a heap that earlier tests left with large free chunks would serve the
+    allocations without faults whatever the setting): freed pages are reused inside the span."""
     script = textwrap.dedent("""
-        import json, os, resource
+        import json, resource
         import torch
         from f3rm_drake import heap
 
@@ -45,13 +45,7 @@ def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
 
         faults = {"glibc": heap._LIBC is not None, "outside": faults_of_allocations()}
         with heap.retained_heap():
-            with heap.retained_heap():  # nested: the outer one's span
-                pass
             faults["inside"] = faults_of_allocations()
-        faults["after"] = faults_of_allocations()
-        os.environ["F3RM_DRAKE_RETAIN_HEAP"] = "0"  # turned off (memory over speed)
-        with heap.retained_heap():
-            faults["turned_off"] = faults_of_allocations()
         print(json.dumps(faults))
     """)
     import json
@@ -69,5 +63,32 @@ def test_freed_training_memory_stays_in_the_process_only_inside_retained_heap():
     # the pages are reused: 1 to 3 of the 8 allocations fault them in on this VM (the heap's growth, and
     # the host reclaiming idle pages), against all 8 outside
     assert faults["inside"] < faults["outside"] / 2, faults
-    assert faults["after"] > 6 * pages, faults  # glibc's defaults again
-    assert faults["turned_off"] > 6 * pages, faults
+
+
+def test_retained_heap_sets_glibc_for_the_outermost_span_only_and_restores_it(monkeypatch):
+    """The allocator settings, through a stand-in libc: page-fault counts after the span varied on
+    this VM (once 3 of 8 allocations faulted with glibc's defaults back), the calls do not."""
+    from f3rm_drake import heap
+
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, param, value):
+            calls.append(("mallopt", param, value))
+
+        def malloc_trim(self, pad):
+            calls.append(("malloc_trim", pad))
+
+    monkeypatch.setattr(heap, "_LIBC", FakeLibc())
+    monkeypatch.delenv("F3RM_DRAKE_RETAIN_HEAP", raising=False)
+    with heap.retained_heap():
+        with heap.retained_heap():  # nested: the outer one's span
+            pass
+        assert calls == [("mallopt", heap._M_MMAP_MAX, 0), ("mallopt", heap._M_TRIM_THRESHOLD, 2**31 - 1)]
+    assert calls[2:] == [("mallopt", heap._M_MMAP_MAX, 65536), ("mallopt", heap._M_TRIM_THRESHOLD, 128 * 1024),
+                         ("malloc_trim", 0)]  # glibc's defaults again, the free memory given back
+    calls.clear()
+    monkeypatch.setenv("F3RM_DRAKE_RETAIN_HEAP", "0")  # turned off (memory over speed)
+    with heap.retained_heap():
+        pass
+    assert calls == []
