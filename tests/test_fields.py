@@ -685,7 +685,7 @@ def test_tsdf_keeps_no_solid_voxel_that_a_view_sees_as_free_space(tiny_scan):
         u, v = (uv[:, :2] / uv[:, 2:]).T
         inside = (p_C[:, 2] > 0) & (u >= 0) & (u < ds.intrinsics.width) & (v >= 0) & (v < ds.intrinsics.height)
         # the nearest depth around the pixel, so that voxels at silhouettes do not count
-        depth = ndimage.minimum_filter(np.where(ds.load_mask(f), ds.load_depth(f), 0.0), size=3)
+        depth = ndimage.minimum_filter(ds.load_masked_depth(f), size=3)
         d = depth[ds.intrinsics.pixel_index(u[inside], v[inside])]
         seen_free[np.nonzero(inside)[0]] |= (d > 0) & (d - p_C[inside, 2] > 2 * trunc_voxels * voxel)
     assert len(x_W) > 1000 and seen_free.sum() == 0, (len(x_W), int(seen_free.sum()))

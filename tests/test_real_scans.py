@@ -121,14 +121,14 @@ def _reprojection_depth_error(ds, reference, i):
     """|depth| differences of frame ``i``'s depth points of ``ds`` seen from ``reference``'s view ``i``."""
     from f3rm_drake.data.scan import backproject_depth
 
-    pts, _ = backproject_depth(np.where(ds.load_mask(i), ds.load_depth(i), 0.0), ds.intrinsics, ds.frames[i].X_WC)
+    pts, _ = backproject_depth(ds.load_masked_depth(i), ds.intrinsics, ds.frames[i].X_WC)
     X_CW = np.linalg.inv(reference.frames[i].X_WC)
     p_C = pts @ X_CW[:3, :3].T + X_CW[:3, 3]
     intr = reference.intrinsics
     u, v = intr.fx * p_C[:, 0] / p_C[:, 2] + intr.cx, intr.fy * p_C[:, 1] / p_C[:, 2] + intr.cy
     seen = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
     rows, cols = intr.pixel_index(u[seen], v[seen])
-    ref = np.where(reference.load_mask(i), reference.load_depth(i), 0.0)[rows, cols]
+    ref = reference.load_masked_depth(i)[rows, cols]
     return np.abs(ref - p_C[seen, 2])[ref > 0]
 
 

@@ -51,8 +51,8 @@ def _scan_page(args: argparse.Namespace) -> int:
     ds = ScanDataset.load(args.scan)
     if not ds.has_depth:
         raise ValueError(f"scan {args.scan} has no depth for some frames: --scan shows depth points")
-    views = [view_points(Capture(ds.load_image(i), np.where(ds.load_mask(i), ds.load_depth(i), 0.0), None,
-                                 ds.poses[i], 0.0), ds.intrinsics, crop=False) for i in range(len(ds))]
+    views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0), ds.intrinsics,
+                         crop=False) for i in range(len(ds))]
     xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=args.voxel)
     meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
     show_scan_in_meshcat(meshcat, ds.poses, ds.intrinsics, xyz, rgb, field_bounds(ds))

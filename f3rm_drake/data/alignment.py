@@ -60,8 +60,7 @@ def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel
     for i, frame in enumerate(dataset.frames):
         X_WC = frame.X_WC.copy()
         X_WC[:3, 3] *= scale
-        p, _ = backproject_depth(np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0), dataset.intrinsics,
-                                 X_WC, stride)
+        p, _ = backproject_depth(dataset.load_masked_depth(i), dataset.intrinsics, X_WC, stride)
         pts.append(p)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts))).voxel_down_sample(voxel)
     pts = np.asarray(cloud.points)
@@ -109,7 +108,7 @@ def pose_scale(dataset: ScanDataset, stride: int = 8, pairs: int = 12) -> float:
     centres = poses[:, :3, 3]
     order = np.argsort(np.linalg.norm(centres[:, None] - centres[None], axis=-1), axis=1)  # scale-free
     views = np.linspace(0, len(dataset) - 1, min(pairs, len(dataset))).round().astype(int)
-    depth = {i: np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0) for i in set(views) | set(order[views, 1])}
+    depth = {i: dataset.load_masked_depth(i) for i in set(views) | set(order[views, 1])}
     clouds = {i: backproject_depth(depth[i], intr, np.eye(4), stride)[0] for i in views}
 
     def disagreement(scale: float) -> float:

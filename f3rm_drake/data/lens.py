@@ -78,7 +78,7 @@ class Lens:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
-def _opencv_matrix(K: np.ndarray) -> np.ndarray:
+def opencv_matrix(K: np.ndarray) -> np.ndarray:
     """``K`` with OpenCV's pixel centres (at integers)."""
     K = np.array(K, dtype=np.float64)
     K[:2, 2] -= 0.5
@@ -93,7 +93,7 @@ def resampling_maps(lens: Lens, intrinsics: CameraIntrinsics) -> tuple[np.ndarra
     (OpenCV pixel centres) and a bool (H, W), True where that point lies within the source image.
     """
     size = (intrinsics.width, intrinsics.height)
-    K_src, K_dst = _opencv_matrix(lens.matrix()), _opencv_matrix(intrinsics.K)
+    K_src, K_dst = opencv_matrix(lens.matrix()), opencv_matrix(intrinsics.K)
     k1, k2, k3, k4, p1, p2 = lens.distortion
     if lens.fisheye:
         map_x, map_y = cv2.fisheye.initUndistortRectifyMap(K_src, np.array([k1, k2, k3, k4]), np.eye(3), K_dst,

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
-from f3rm_drake.data.lens import Lens
+from f3rm_drake.data.lens import Lens, opencv_matrix
 from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, CameraIntrinsics, ScanDataset
 from f3rm_drake.frames import opencv_to_opengl, similarity_scale
 from f3rm_drake.io import atomic_directory, atomic_write_json
@@ -34,9 +34,7 @@ def lens_source_maps(lens: Lens, intrinsics: CameraIntrinsics) -> tuple[np.ndarr
     ``lens.resampling_maps``, by OpenCV's iterative ``undistortPoints``."""
     v, u = np.mgrid[0:intrinsics.height, 0:intrinsics.width].astype(np.float64)
     pixels = np.stack([u, v], -1).reshape(-1, 1, 2)
-    K_lens, K_pin = lens.matrix(), np.array(intrinsics.K, dtype=np.float64)
-    K_lens[:2, 2] -= 0.5
-    K_pin[:2, 2] -= 0.5
+    K_lens, K_pin = opencv_matrix(lens.matrix()), opencv_matrix(intrinsics.K)
     k1, k2, k3, k4, p1, p2 = lens.distortion
     if lens.fisheye:
         src = cv2.fisheye.undistortPoints(pixels, K_lens, np.array([k1, k2, k3, k4]), P=K_pin)

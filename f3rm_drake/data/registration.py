@@ -53,7 +53,7 @@ def rigid_fit(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray:
 def _view_cloud(dataset: ScanDataset, i: int, box: np.ndarray, voxel: float):
     import open3d as o3d
 
-    depth = np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0)
+    depth = dataset.load_masked_depth(i)
     p_C, _ = backproject_depth(depth, dataset.intrinsics, np.eye(4))
     X_WC = dataset.frames[i].X_WC
     p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]

@@ -225,6 +225,10 @@ class ScanDataset:
                            resizable=True).astype(np.float32)
         return np.nan_to_num(depth * self.depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
 
+    def load_masked_depth(self, i: int) -> np.ndarray:
+        """``load_depth(i)`` with 0 (no return) where ``load_mask(i)`` is False: the depth training may use."""
+        return np.where(self.load_mask(i), self.load_depth(i), np.float32(0.0))
+
     def load_labels(self, i: int) -> np.ndarray:
         """Label image ``i`` as (H, W) int32 ids (see ``ground_truth['labels']``)."""
         if self.frames[i].label_path is None:

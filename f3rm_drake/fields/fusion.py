@@ -71,7 +71,7 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
     K = o3c.Tensor(dataset.intrinsics.K, dtype=o3c.float64)
 
     def depth_and_extrinsic(i: int):
-        masked_depth = np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0).astype(np.float32)
+        masked_depth = dataset.load_masked_depth(i)
         return (o3d.t.geometry.Image(o3c.Tensor(masked_depth)),
                 o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64))
 

@@ -104,8 +104,7 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
         return
     inside, depths = 0, []
     for i, frame in enumerate(dataset.frames):
-        pts, _ = backproject_depth(np.where(dataset.load_mask(i), dataset.load_depth(i), 0.0), intr, frame.X_WC,
-                                   stride=8)
+        pts, _ = backproject_depth(dataset.load_masked_depth(i), intr, frame.X_WC, stride=8)
         inside += int(((pts >= box[0]) & (pts <= box[1])).all(1).sum())
         depths.append(np.linalg.norm(pts - frame.X_WC[:3, 3], axis=1))
     depths = np.concatenate(depths)
