@@ -180,7 +180,7 @@ def test_npy_depth_reads_as_png_depth_and_a_scaled_world_from_nerf_maps_to_the_r
 
     def edit(meta):
         for i, fr in enumerate(meta["frames"]):
-            depth = original.load_depth(i)
+            depth = original.load_depth(i).copy()
             depth[0, 0] = np.nan  # no return, as real sensors write it
             np.save(s / f"depth/frame_{i:05d}.npy", depth)
             fr["depth_file_path"] = f"depth/frame_{i:05d}.npy"
@@ -193,7 +193,7 @@ def test_npy_depth_reads_as_png_depth_and_a_scaled_world_from_nerf_maps_to_the_r
     _write_transforms(s, edit)
     ds = ScanDataset.load(s)
     for i in (0, 5):
-        expected = original.load_depth(i)
+        expected = original.load_depth(i).copy()
         expected[0, 0] = 0.0
         np.testing.assert_array_equal(ds.load_depth(i), expected)
     np.testing.assert_allclose(ds.poses, original.poses, atol=1e-9)

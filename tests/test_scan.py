@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from f3rm_drake import cli
-from f3rm_drake.data.scan import ScanDataset, backproject_depth
+from f3rm_drake.data.scan import CACHE_MB_ENV, ScanDataset, backproject_depth
 from f3rm_drake.scan_path import ScanPathConfig, d415_intrinsics, helical_scan_poses, look_at
 from f3rm_drake.systems.scan import Capture, ScanUnreachableError, fuse_points, run_scan, view_points
 from f3rm_drake.systems.world import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
@@ -118,6 +118,49 @@ def test_scan_format_round_trips_and_matches_ground_truth(tiny_scan):
         assert not mask[(labels == ROBOT_LABEL) | (labels == BACKGROUND_LABEL)].any()
         assert mask[labels == TABLE_LABEL].all() and mask[labels >= FIRST_OBJECT_LABEL].all()
     assert robot_seen > 0
+
+
+def test_decoded_files_are_read_once_within_the_budget_and_handed_out_read_only(tiny_scan, monkeypatch):
+    decodes = []
+    imread = cv2.imread
+    monkeypatch.setattr(cv2, "imread", lambda path, flags: decodes.append(path) or imread(path, flags))
+    loaders = ("load_image", "load_depth", "load_mask")
+    single_pass = ScanDataset.load(tiny_scan, cache_mb=0)
+    first = {(name, i): getattr(single_pass, name)(i) for name in loaders for i in range(len(single_pass))}
+    for name, i in first:
+        getattr(single_pass, name)(i)
+    assert len(decodes) == 2 * len(first) and single_pass.decoded.used_bytes == 0
+
+    decodes.clear()
+    ds = ScanDataset.load(tiny_scan)  # the default budget holds the whole scan
+    ds.validate_images()
+    assert len(decodes) == len(first)
+    registered = ds.with_poses({0: np.eye(4)})
+    for (name, i), arr in first.items():
+        for view in (ds, registered):
+            np.testing.assert_array_equal(getattr(view, name)(i), arr)
+    assert len(decodes) == len(first), "a file was decoded again"
+
+    # a budget of frame 0's image and depth keeps just those; the rest is decoded on every read
+    budget = first["load_image", 0].nbytes + first["load_depth", 0].nbytes
+    decodes.clear()
+    small = ScanDataset.load(tiny_scan, cache_mb=budget / 2**20)
+    for _ in range(2):
+        for i in range(3):
+            small.load_image(i), small.load_depth(i)
+    assert len(decodes) == 2 + 2 * 2 * 2 and small.decoded.used_bytes == budget
+
+    # what is handed out is read-only, kept or not: no caller can change another's copy
+    for view in (ds, single_pass):
+        for arr in (view.load_image(1), view.load_depth(1), view.load_mask(1), view.load_labels(1),
+                    view.load_masked_depth(1)):
+            with pytest.raises(ValueError, match="read-only"):
+                arr[0, 0] = 0
+    monkeypatch.setenv(CACHE_MB_ENV, "0")
+    assert ScanDataset.load(tiny_scan).decoded.budget_bytes == 0
+    monkeypatch.setenv(CACHE_MB_ENV, "lots")
+    with pytest.raises(ValueError, match=CACHE_MB_ENV):
+        ScanDataset.load(tiny_scan)
 
 
 def test_every_object_is_seen_in_at_least_20_of_50_views(tiny_scan, tmp_path):

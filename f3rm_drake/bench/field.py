@@ -174,6 +174,7 @@ def main(argv: list[str]) -> int:
 
     for name, head in (("fusion (hash grid)", None), ("fusion (frequency only)", frequency_feature_head())):
         cfg = FusionConfig() if head is None else dataclasses.replace(FusionConfig(), feature_head=head)
+        dataset = ScanDataset.load(scan)  # each build decodes the files itself, as from a fresh process
         with PeakMemory(args.device) as mem:
             t0 = time.perf_counter()
             field = build_fusion_field(dataset, train, features.teacher, features, bounds, cfg, args.device,

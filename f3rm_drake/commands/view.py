@@ -48,7 +48,7 @@ def _scan_page(args: argparse.Namespace) -> int:
 
     if args.query:
         raise ValueError("--query needs --scene (a trained field), not --scan")
-    ds = ScanDataset.load(args.scan)
+    ds = ScanDataset.load(args.scan, cache_mb=0)  # each file is read once
     if not ds.has_depth:
         raise ValueError(f"scan {args.scan} has no depth for some frames: --scan shows depth points")
     views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0), ds.intrinsics,

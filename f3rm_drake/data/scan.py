@@ -28,8 +28,9 @@ scans, supply it for real scans).
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -45,6 +46,9 @@ TRANSFORMS = "transforms.json"
 GROUND_TRUTH = "ground_truth.json"
 FEATURES_DIR = "features"  # teacher feature caches (``teachers.cache``)
 DEPTH_SCALE = 0.001  # metres per unit in 16-bit depth PNGs
+#: Environment variable: MB of decoded files each ``ScanDataset`` keeps (``DecodedFiles``); 0 keeps none.
+CACHE_MB_ENV = "F3RM_DRAKE_SCAN_CACHE_MB"
+DEFAULT_CACHE_MB = 2048
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +106,50 @@ def backproject_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, X_WC: n
     return p_C @ X_WC[:3, :3].T + X_WC[:3, 3], np.stack([u, v], axis=1)
 
 
+def read_only(arr: np.ndarray) -> np.ndarray:
+    """``arr``, no longer writeable (arrays a ``ScanDataset`` hands out may be shared)."""
+    arr.flags.writeable = False
+    return arr
+
+
+class DecodedFiles:
+    """Decoded frame files (images, depth, masks, labels) kept in memory up to ``budget_bytes``.
+
+    Training reads each file several times (checks, fusion, ray sampling, evaluation); decoding a
+    1920x1080 PNG takes about 30 ms. Files are kept in the order they are first read until the
+    budget is full, then read again every time (never evicted: repeated passes over a scan larger
+    than the budget still find its first frames). Arrays handed out are read-only, cached or not.
+    """
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget_bytes = int(budget_bytes)
+        self.used_bytes = 0
+        self._arrays: dict[tuple[str, int], np.ndarray] = {}
+
+    @classmethod
+    def from_environment(cls) -> "DecodedFiles":
+        """A cache of ``$F3RM_DRAKE_SCAN_CACHE_MB`` MB (default ``DEFAULT_CACHE_MB``)."""
+        value = os.environ.get(CACHE_MB_ENV, "").strip() or str(DEFAULT_CACHE_MB)
+        try:
+            mb = float(value)
+        except ValueError:
+            mb = -1.0
+        if not mb >= 0:
+            raise ValueError(f"${CACHE_MB_ENV} must be a number of MB >= 0 (0 keeps no decoded files), "
+                             f"not {value!r}")
+        return cls(int(mb * 2**20))
+
+    def get(self, kind: str, i: int, read: Callable[[], np.ndarray]) -> np.ndarray:
+        """File ``kind`` of frame ``i``: kept, or ``read()`` (and kept if it fits)."""
+        arr = self._arrays.get((kind, i))
+        if arr is None:
+            arr = read_only(read())
+            if self.used_bytes + arr.nbytes <= self.budget_bytes:
+                self._arrays[(kind, i)] = arr
+                self.used_bytes += arr.nbytes
+        return arr
+
+
 @dataclasses.dataclass
 class Frame:
     """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base; ``lens``: the
@@ -125,12 +173,15 @@ class ScanDataset:
         frames: list[Frame],
         depth_scale: float = DEPTH_SCALE,
         ground_truth: dict[str, Any] | None = None,
+        decoded: DecodedFiles | None = None,
     ) -> None:
         self.root = Path(root)
         self.intrinsics = intrinsics
         self.frames = frames
         self.depth_scale = depth_scale
         self.ground_truth = ground_truth
+        #: decoded files, shared by ``with_poses`` views; ``DecodedFiles.from_environment()`` by default
+        self.decoded = DecodedFiles.from_environment() if decoded is None else decoded
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -156,11 +207,14 @@ class ScanDataset:
         """A view of the same scan whose frames ``poses`` names (index -> 4x4 X_WC) have those poses."""
         frames = [dataclasses.replace(f, X_WC=np.asarray(poses[i], dtype=float)) if i in poses else f
                   for i, f in enumerate(self.frames)]
-        return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth)
+        return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth, self.decoded)
 
     @classmethod
-    def load(cls, root: str | Path) -> "ScanDataset":
-        """Reads and checks ``root/transforms.json``; raises ValueError on bad content."""
+    def load(cls, root: str | Path, cache_mb: float | None = None) -> "ScanDataset":
+        """Reads and checks ``root/transforms.json``; raises ValueError on bad content.
+
+        ``cache_mb``: MB of decoded files to keep (``DecodedFiles``; default ``$F3RM_DRAKE_SCAN_CACHE_MB``
+        or 2048; 0 for a single pass over the files)."""
         root = Path(root)
         meta = read_json(root / TRANSFORMS, "scan transforms file")
         where = str(root / TRANSFORMS)
@@ -207,12 +261,13 @@ class ScanDataset:
                                 paths["mask_path"], None if lenses[i].is_pinhole(intr) else lenses[i]))
         gt_path = root / GROUND_TRUTH
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
-        return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt)
+        decoded = DecodedFiles.from_environment() if cache_mb is None else DecodedFiles(int(cache_mb * 2**20))
+        return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt, decoded)
 
     def load_image(self, i: int) -> np.ndarray:
-        """RGB image ``i`` as (H, W, 3) uint8."""
-        img = self._read(i, self.frames[i].image_path, cv2.IMREAD_COLOR, "image", cv2.INTER_LINEAR)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        """RGB image ``i`` as (H, W, 3) uint8 (read-only, as every ``load_*`` array: copy it to edit)."""
+        return self.decoded.get("image", i, lambda: cv2.cvtColor(
+            self._read(i, self.frames[i].image_path, cv2.IMREAD_COLOR, "image", cv2.INTER_LINEAR), cv2.COLOR_BGR2RGB))
 
     def load_depth(self, i: int) -> np.ndarray:
         """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return.
@@ -221,23 +276,32 @@ class ScanDataset:
         map of the image's aspect ratio (a phone's LiDAR) is resized to it at the nearest pixel."""
         if self.frames[i].depth_path is None:
             raise ValueError(f"scan {self.root} has no depth for frame {i}")
+        return self.decoded.get("depth", i, lambda: self._read_depth(i))
+
+    def _read_depth(self, i: int) -> np.ndarray:
         depth = self._read(i, self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth",
                            resizable=True).astype(np.float32)
         return np.nan_to_num(depth * self.depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
 
     def load_masked_depth(self, i: int) -> np.ndarray:
         """``load_depth(i)`` with 0 (no return) where ``load_mask(i)`` is False: the depth training may use."""
-        return np.where(self.load_mask(i), self.load_depth(i), np.float32(0.0))
+        return read_only(np.where(self.load_mask(i), self.load_depth(i), np.float32(0.0)))
 
     def load_labels(self, i: int) -> np.ndarray:
         """Label image ``i`` as (H, W) int32 ids (see ``ground_truth['labels']``)."""
         if self.frames[i].label_path is None:
             raise ValueError(f"scan {self.root} has no label images")
-        return self._read(i, self.frames[i].label_path, cv2.IMREAD_UNCHANGED, "labels").astype(np.int32)
+        return self.decoded.get("labels", i, lambda: self._read(i, self.frames[i].label_path, cv2.IMREAD_UNCHANGED,
+                                                                "labels").astype(np.int32))
 
     def load_mask(self, i: int) -> np.ndarray:
         """(H, W) bool: True where pixel ``i`` supervises training (all True without a mask and a lens);
         False where a resampled frame's (``Frame.lens``) rays leave its own image."""
+        if self.frames[i].mask_path is None and self.frames[i].lens is None:  # nothing to read, nothing kept
+            return read_only(np.ones((self.intrinsics.height, self.intrinsics.width), dtype=bool))
+        return self.decoded.get("mask", i, lambda: self._read_mask(i))
+
+    def _read_mask(self, i: int) -> np.ndarray:
         frame = self.frames[i]
         if frame.mask_path is None:
             mask = np.ones((self.intrinsics.height, self.intrinsics.width), dtype=bool)

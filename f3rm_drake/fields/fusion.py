@@ -78,7 +78,7 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
     # Every view updates every block near any view's surface: a block near one view's surface that
     # another view sees as free space in front of its own surface must record it as free (integrating
     # each view into its own blocks only left such voxels unobserved, hence solid: phantom walls).
-    # The depth is read twice rather than held: a long high-resolution scan's depth need not fit in memory.
+    # The depth is read twice, not held here: the dataset keeps what fits its budget (``DecodedFiles``).
     blocks = []
     for i in tqdm(frames, desc="tsdf blocks", disable=not progress, leave=False):
         depth, extrinsic = depth_and_extrinsic(i)

@@ -134,7 +134,7 @@ def extract_features(scan_dir: str | Path, teacher, batch_size: int | None = Non
     ``get_teacher(name, **teacher_kwargs)``, which fails before any work when
     weights are missing). Returns the cached ``FeatureMaps``.
     """
-    scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir)
+    scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir, cache_mb=0)  # one pass
     if isinstance(teacher, str):
         spec = get_spec(teacher)
         if spec.kind == "field":
