@@ -97,7 +97,7 @@ def seen_cells(grid: OccupancyGrid, X_WCs: np.ndarray, intrinsics: CameraIntrins
     K = torch.as_tensor(intrinsics.K, dtype=torch.float64, device=centres.device)
     for X_WC, mask in zip(X_WCs, masks):
         X_CW = torch.as_tensor(np.linalg.inv(X_WC), dtype=torch.float64, device=centres.device)
-        mask_t = torch.as_tensor(mask, device=centres.device)
+        mask_t = torch.tensor(mask, device=centres.device)  # a copy: scan arrays are read-only
         for s in range(0, centres.shape[0], chunk):
             p_C = centres[s:s + chunk] @ X_CW[:3, :3].T + X_CW[:3, 3]
             uv = (p_C @ K.T)[:, :2] / p_C[:, 2:].clamp(min=1e-9)
