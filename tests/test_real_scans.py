@@ -278,6 +278,55 @@ def test_align_puts_a_scan_from_another_world_on_its_table(tiny_scan, tmp_path, 
     assert np.linalg.norm(objects[:, :2].mean(0) - [0.45, 0.0]) < 0.05, objects[:, :2].mean(0)
 
 
+def test_align_finds_the_table_of_a_scan_without_depth_in_its_point_cloud(tiny_scan, tmp_path, capsys):
+    import open3d as o3d
+
+    from f3rm_drake.cli import main
+    from f3rm_drake.fields.training import check_scan_sees_box, field_bounds
+
+    original = ScanDataset.load(tiny_scan)
+    s = tmp_path / "colmap"
+    unit = 0.4  # metres per unit of the moved poses and points, as COLMAP's arbitrary ones
+    nerf_from_world = np.eye(4)
+    nerf_from_world[:3, :3] = cv2.Rodrigues(np.array([0.9, 0.4, -1.1]))[0] / unit
+    nerf_from_world[:3, 3] = np.array([-0.4, 1.2, 0.6]) / unit
+    as_real_scan(tiny_scan, s, nerf_from_world=nerf_from_world, depth=False, point_cloud=3000)
+    ds = ScanDataset.load(s)
+    assert not ds.has_depth and ds.point_cloud is not None and not list(s.glob("depth/*"))
+    points, colors = ds.point_cloud.load()
+    assert points.shape == (3000, 3) and colors.shape == (3000, 3) and colors.dtype == np.uint8
+    assert main(["align", "--data", str(s), "--scale", "auto"]) == 2
+    assert "scale of its poses cannot be measured" in capsys.readouterr().err
+    assert main(["align", "--data", str(s), "--scale", str(unit)]) == 0
+    out = capsys.readouterr().out
+    assert "no depth: the table is found in the point cloud" in out and "table plane" in out
+    ds = ScanDataset.load(s)
+    # the aligned world is W turned about z only: the table at z = 0, as from the depth
+    rel = [ds.frames[i].X_WC @ np.linalg.inv(original.frames[i].X_WC) for i in range(len(ds))]
+    assert max(np.abs(r - rel[0]).max() for r in rel) < 1e-6
+    assert np.degrees(np.arccos(np.clip(rel[0][2, 2], -1, 1))) < 0.5 and abs(rel[0][2, 3]) < 0.003, rel[0]
+    points, _ = ds.point_cloud.load()  # read through the new world_from_nerf, now in metres in W
+    objects = points[points[:, 2] > 0.01]
+    assert np.linalg.norm(objects[:, :2].mean(0) - [0.45, 0.0]) < 0.05 and ds.poses[:, 0, 3].mean() > 0.45
+    html = tmp_path / "colmap.html"
+    assert main(["view", "--scan", str(s), "--html", str(html)]) == 0
+    assert capsys.readouterr().out.startswith("3000 points from ") and html.stat().st_size > 100_000
+    check_scan_sees_box(ds, field_bounds(ds))  # aligned: the cloud lies in the box
+    cloud = o3d.io.read_point_cloud(str(ds.point_cloud.path))
+    cloud.translate(nerf_from_world[:3, :3] @ [5.0, 0.0, 0.0])  # the points 5 m off the poses
+    o3d.io.write_point_cloud(str(ds.point_cloud.path), cloud)
+    with pytest.raises(ValueError, match=r"only 0.0 % of the points of the point cloud .* lie in the field's box"):
+        check_scan_sees_box(ScanDataset.load(s), field_bounds(ds))
+
+    _write_transforms(s, lambda m: m.pop("ply_file_path"))
+    for argv in (["align", "--data", str(s), "--scale", "1"], ["view", "--scan", str(s), "--html", str(html)]):
+        assert main(argv) == 2
+        assert "neither depth for every frame nor a point cloud" in capsys.readouterr().err
+    _write_transforms(s, lambda m: m.__setitem__("ply_file_path", "missing.ply"))
+    with pytest.raises(FileNotFoundError, match="ply_file_path .*missing.ply does not exist"):
+        ScanDataset.load(s)
+
+
 def test_a_photo_with_an_exif_rotation_reads_as_stored(tiny_scan, tmp_path):
     from PIL import Image
 

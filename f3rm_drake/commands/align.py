@@ -1,12 +1,13 @@
-"""``f3rm-drake align``: put a real RGB-D scan's poses in a table frame (``world_from_nerf``)."""
+"""``f3rm-drake align``: put a real scan's poses in a table frame (``world_from_nerf``)."""
 
 from __future__ import annotations
 
 import argparse
 import math
 
-HELP = ("find a world frame for a real RGB-D scan from its depth (z up from the table plane, the objects at "
-        "the workspace centre) and write it as world_from_nerf in its transforms.json")
+HELP = ("find a world frame for a real scan from its depth, or without depth from its point cloud (nerfstudio's "
+        "ply_file_path): z up from the table plane, the objects at the workspace centre; written as "
+        "world_from_nerf in its transforms.json")
 
 
 def _scale(text: str) -> str | float:
@@ -19,10 +20,13 @@ def _scale(text: str) -> str | float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="scan directory (nerfstudio transforms.json with depth)")
+    parser.add_argument("--data", required=True,
+                        help="scan directory (nerfstudio transforms.json with depth, or with a ply_file_path)")
     parser.add_argument("--scale", type=_scale, default=1.0,
                         help="metres per unit of the poses: 1 for metric poses (a phone's), a number, or 'auto' "
-                             "(from the depth, e.g. for COLMAP's poses); the depth's estimate is printed either way")
+                             "(from the depth, e.g. for COLMAP's poses; the depth's estimate is printed either way). "
+                             "Without depth: the cameras' true height above the table over the height printed "
+                             "at --scale 1")
     parser.add_argument("--dry-run", action="store_true", help="print the frame, write nothing")
 
 
@@ -33,12 +37,22 @@ def run(args: argparse.Namespace) -> int:
     from f3rm_drake.data.scan import ScanDataset
 
     dataset = ScanDataset.load(args.data)
-    estimate = pose_scale(dataset)
-    scale = estimate if args.scale == "auto" else args.scale
-    print(f"the depth puts the poses at {estimate:.4g} m per unit")
-    if abs(math.log(estimate / scale)) > math.log(1.05):
-        print(f"warning: --scale {scale:g} differs from that; pass --scale auto or --scale {estimate:.4g} if the "
-              "poses are not metric")
+    if dataset.has_depth:
+        estimate = pose_scale(dataset)
+        scale = estimate if args.scale == "auto" else args.scale
+        print(f"the depth puts the poses at {estimate:.4g} m per unit")
+        if abs(math.log(estimate / scale)) > math.log(1.05):
+            print(f"warning: --scale {scale:g} differs from that; pass --scale auto or --scale {estimate:.4g} if the "
+                  "poses are not metric")
+    else:
+        if args.scale == "auto":
+            raise ValueError(f"scan {args.data} has no depth for some frames, so the scale of its poses cannot be "
+                             "measured: pass --scale (metres per unit; at --scale 1 the heights printed are in the "
+                             "poses' units)")
+        scale = args.scale
+        if dataset.point_cloud is not None:  # else table_frame says what is missing
+            print(f"no depth: the table is found in the point cloud {dataset.point_cloud.path}, at {scale:g} m per "
+                  "unit of the poses")
     frame = table_frame(dataset, scale=scale)
     print(frame.summary())
     if args.dry_run:

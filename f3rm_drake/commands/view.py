@@ -9,13 +9,15 @@ import numpy as np
 
 HELP = ("Write a self-contained Meshcat page of a scene directory: the field's surface points coloured by "
         "RGB, by a PCA of the features, and by similarity to a text query (teachers with text); or of a scan "
-        "(--scan): its depth points, cameras and the field's box, to check a real scan's world frame.")
+        "(--scan): its depth points (or its point cloud file), cameras and the field's box, to check a real scan's "
+        "world frame.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--scene", type=Path, help="scene directory (from `f3rm-drake train`)")
-    what.add_argument("--scan", type=Path, help="scan directory with depth: its points, cameras and the field's box")
+    what.add_argument("--scan", type=Path, help="scan directory with depth or a point cloud (ply_file_path): its "
+                                                "points, cameras and the field's box")
     parser.add_argument("--html", required=True, type=Path, help="HTML file to write")
     parser.add_argument("--query", default=None, help="text query for a similarity heatmap")
     parser.add_argument("--voxel", type=float, default=0.0075, help="point spacing (m)")
@@ -39,7 +41,8 @@ def _write(meshcat, html: Path) -> None:
 
 
 def _scan_page(args: argparse.Namespace) -> int:
-    """The scan's depth points (uncropped: a wrong world frame shows), cameras and field box in W."""
+    """The scan's depth points (uncropped: a wrong world frame shows), or without depth its point cloud,
+    cameras and field box in W."""
     from pydrake.geometry import Meshcat, MeshcatParams
 
     from f3rm_drake.data.scan import ScanDataset
@@ -49,15 +52,22 @@ def _scan_page(args: argparse.Namespace) -> int:
     if args.query:
         raise ValueError("--query needs --scene (a trained field), not --scan")
     ds = ScanDataset.load(args.scan, cache_mb=0)  # each file is read once
-    if not ds.has_depth:
-        raise ValueError(f"scan {args.scan} has no depth for some frames: --scan shows depth points")
-    views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0), ds.intrinsics,
-                         crop=False) for i in range(len(ds))]
-    xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=args.voxel)
+    if ds.has_depth:
+        views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0),
+                             ds.intrinsics, crop=False) for i in range(len(ds))]
+        xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=args.voxel)
+        source = f"the depth of {len(ds)} views"
+    elif ds.point_cloud is not None:
+        xyz, rgb = ds.point_cloud.load()
+        rgb = np.full((len(xyz), 3), 200, np.uint8) if rgb is None else rgb
+        source = str(ds.point_cloud.path)
+    else:
+        raise ValueError(f"scan {args.scan} has neither depth for every frame nor a point cloud (ply_file_path): "
+                         "--scan shows its points")
     meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
     show_scan_in_meshcat(meshcat, ds.poses, ds.intrinsics, xyz, rgb, field_bounds(ds))
     _write(meshcat, args.html)
-    print(f"{len(xyz)} points of {len(ds)} views; page written to {args.html} (scan/box: the field's box in W; "
+    print(f"{len(xyz)} points from {source}; page written to {args.html} (scan/box: the field's box in W; "
           "the grid is the table plane z = 0)")
     return 0
 

@@ -1,8 +1,9 @@
-"""A world frame for a real RGB-D scan whose poses are in a frame of their own (a phone's, COLMAP's).
+"""A world frame for a real scan whose poses are in a frame of their own (a phone's, COLMAP's).
 
 Fields, grasps and their workspace live in the robot base frame W: z up, the table top at
 z = 0, the workspace x 0.1..0.8, y -0.4..0.4 m. ``table_frame`` puts a scan there from its
-depth: the dominant plane of all views' depth points (Open3D RANSAC) is the table, its normal
+points: all views' depth points, or for a scan without depth its point cloud (nerfstudio's
+``ply_file_path``, e.g. COLMAP's sparse points). Their dominant plane (Open3D RANSAC) is the table, its normal
 towards the cameras is z; the objects (points 1-35 cm above it, near their median) have their
 centroid placed at the workspace's centre; x points from them towards the mean camera, along
 the table (the Drake scans look back at the robot from the far side, +x), or along the scan's
@@ -40,32 +41,27 @@ class TableFrame:
     camera_heights_m: tuple[float, float]  # min, max above the table
 
     def summary(self) -> str:
-        return (f"table plane: {100 * self.plane_inlier_fraction:.0f} % of the depth points within 1 cm "
+        return (f"table plane: {100 * self.plane_inlier_fraction:.0f} % of the points within 1 cm "
                 f"(RMS {1000 * self.plane_rms_m:.1f} mm); {self.object_points} object points; cameras "
                 f"{self.camera_heights_m[0]:.2f}-{self.camera_heights_m[1]:.2f} m above the table")
 
 
 def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel: float = 0.005,
                 seed: int = 0) -> TableFrame:
-    """The frame W of ``dataset`` from its depth (see the module docstring); ``scale``: metres per unit of
-    its poses (depth is metric through ``depth_unit_scale_factor``)."""
+    """The frame W of ``dataset`` from its depth points, or without depth from its point cloud (see the
+    module docstring); ``scale``: metres per unit of its poses (and of its point cloud; depth is metric
+    through ``depth_unit_scale_factor``)."""
     import open3d as o3d
 
-    if not dataset.has_depth:
-        raise ValueError(f"scan {dataset.root} has no depth for some frames: the table frame is found from depth")
     if not scale > 0:
         raise ValueError(f"scale must be positive (metres per unit of the poses), got {scale}")
     centres = np.stack([f.X_WC[:3, 3] for f in dataset.frames]) * scale
-    pts = []
-    for i, frame in enumerate(dataset.frames):
-        X_WC = frame.X_WC.copy()
-        X_WC[:3, 3] *= scale
-        p, _ = backproject_depth(dataset.load_masked_depth(i), dataset.intrinsics, X_WC, stride)
-        pts.append(p)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts))).voxel_down_sample(voxel)
+    points = o3d.utility.Vector3dVector(scene_points(dataset, scale, stride))
+    cloud = o3d.geometry.PointCloud(points).voxel_down_sample(voxel)
     pts = np.asarray(cloud.points)
     if len(pts) < 100:
-        raise ValueError(f"scan {dataset.root} has only {len(pts)} depth points (after masks): too few for a table")
+        raise ValueError(f"scan {dataset.root} has only {len(pts)} points (after masks, {1000 * voxel:g} mm apart): "
+                         "too few for a table")
     o3d.utility.random.seed(seed)
     plane, inliers = cloud.segment_plane(0.01, 3, 1000)
     n, d = np.asarray(plane[:3], dtype=float), float(plane[3])
@@ -96,6 +92,22 @@ def table_frame(dataset: ScanDataset, scale: float = 1.0, stride: int = 4, voxel
     heights = centres @ n + d
     return TableFrame(T, scale, len(inliers) / len(pts), float(np.sqrt(np.mean(height[inliers] ** 2))), len(above),
                       (float(heights.min()), float(heights.max())))
+
+
+def scene_points(dataset: ScanDataset, scale: float = 1.0, stride: int = 4) -> np.ndarray:
+    """(N, 3) points of the scene in W, in metres at ``scale`` metres per unit of the poses: every
+    ``stride``-th unmasked depth pixel of every view, or for a scan without depth its point cloud."""
+    if dataset.has_depth:
+        pts = []
+        for i, frame in enumerate(dataset.frames):
+            X_WC = frame.X_WC.copy()
+            X_WC[:3, 3] *= scale
+            pts.append(backproject_depth(dataset.load_masked_depth(i), dataset.intrinsics, X_WC, stride)[0])
+        return np.concatenate(pts)
+    if dataset.point_cloud is None:
+        raise ValueError(f"scan {dataset.root} has neither depth for every frame nor a point cloud (nerfstudio's "
+                         "ply_file_path, e.g. COLMAP's sparse_pc.ply): no points to find the table in")
+    return dataset.point_cloud.load()[0] * scale
 
 
 def pose_scale(dataset: ScanDataset, stride: int = 8, pairs: int = 12) -> float:

@@ -19,7 +19,8 @@ the background beyond the table). Scans of real cameras may also give the intrin
 frame and a lens (``camera_model`` ``OPENCV`` with ``k1, k2, k3, p1, p2``, or ``OPENCV_FISHEYE``
 with ``k1..k4``): such frames are resampled onto one pinhole camera when read (``data.lens``),
 and depth may be ``.npy`` arrays (as nerfstudio reads them). Extra keys:
-``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``f3rm_drake_version``
+``depth_unit_scale_factor`` (metres per depth unit, 0.001), ``ply_file_path`` (nerfstudio's key: a
+point cloud in the poses' frame, e.g. COLMAP's sparse points, ``sparse_pc.ply``), ``f3rm_drake_version``
 and ``world_from_nerf`` (4x4, rigid or with a uniform scale, e.g. for COLMAP's units: maps the
 nerfstudio world of the poses to the robot base frame W, in metres; identity for simulated
 scans, supply it for real scans).
@@ -150,6 +151,27 @@ class DecodedFiles:
         return arr
 
 
+@dataclasses.dataclass(frozen=True)
+class PointCloudFile:
+    """The scan's point cloud file (``ply_file_path``) and ``world_from_nerf``, the map of its frame to W."""
+
+    path: Path
+    world_from_nerf: np.ndarray
+
+    def load(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, 3) points in W (in the poses' units) and their (N, 3) uint8 RGB, or None without colours."""
+        import open3d as o3d
+
+        cloud = o3d.io.read_point_cloud(str(self.path))
+        points = np.asarray(cloud.points, dtype=np.float64)
+        if len(points) == 0:
+            raise ValueError(f"point cloud {self.path} holds no points (or is not a file Open3D reads: "
+                             ".ply, .pcd, .xyz)")
+        M = self.world_from_nerf
+        colors = (np.asarray(cloud.colors) * 255).round().astype(np.uint8) if cloud.has_colors() else None
+        return points @ M[:3, :3].T + M[:3, 3], colors
+
+
 @dataclasses.dataclass
 class Frame:
     """One posed view. ``X_WC``: camera-to-world, OpenCV convention, W = robot base; ``lens``: the
@@ -174,6 +196,7 @@ class ScanDataset:
         depth_scale: float = DEPTH_SCALE,
         ground_truth: dict[str, Any] | None = None,
         decoded: DecodedFiles | None = None,
+        point_cloud: PointCloudFile | None = None,
     ) -> None:
         self.root = Path(root)
         self.intrinsics = intrinsics
@@ -182,6 +205,7 @@ class ScanDataset:
         self.ground_truth = ground_truth
         #: decoded files, shared by ``with_poses`` views; ``DecodedFiles.from_environment()`` by default
         self.decoded = DecodedFiles.from_environment() if decoded is None else decoded
+        self.point_cloud = point_cloud  # nerfstudio's ply_file_path, if given
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -207,7 +231,8 @@ class ScanDataset:
         """A view of the same scan whose frames ``poses`` names (index -> 4x4 X_WC) have those poses."""
         frames = [dataclasses.replace(f, X_WC=np.asarray(poses[i], dtype=float)) if i in poses else f
                   for i, f in enumerate(self.frames)]
-        return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth, self.decoded)
+        return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth, self.decoded,
+                           self.point_cloud)
 
     @classmethod
     def load(cls, root: str | Path, cache_mb: float | None = None) -> "ScanDataset":
@@ -259,10 +284,17 @@ class ScanDataset:
                 raise ValueError(f"frame {i}: no file_path")
             frames.append(Frame(paths["file_path"], X_WC, paths["depth_file_path"], paths["label_file_path"],
                                 paths["mask_path"], None if lenses[i].is_pinhole(intr) else lenses[i]))
+        point_cloud = None
+        if meta.get("ply_file_path") is not None:
+            ply = root / meta["ply_file_path"]
+            if not ply.is_file():
+                raise FileNotFoundError(f"{where}: ply_file_path {ply} does not exist")
+            point_cloud = PointCloudFile(ply, world_from_nerf)
         gt_path = root / GROUND_TRUTH
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
         decoded = DecodedFiles.from_environment() if cache_mb is None else DecodedFiles(int(cache_mb * 2**20))
-        return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt, decoded)
+        return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt, decoded,
+                   point_cloud)
 
     def load_image(self, i: int) -> np.ndarray:
         """RGB image ``i`` as (H, W, 3) uint8 (read-only, as every ``load_*`` array: copy it to edit)."""

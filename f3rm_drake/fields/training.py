@@ -84,12 +84,12 @@ MIN_DEPTH_IN_BOX = 0.02
 
 def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
     """Fails before training when the scan cannot hold the field's box ``box`` (2, 3): no view
-    sees it, or (with depth) almost no depth point lies in it. A real scan's world frame
-    (``world_from_nerf``), depth units or workspace are then most likely wrong. Warns when
-    fewer than half of the views see the box."""
+    sees it, or almost none of its depth points (without depth: of its point cloud's) lies in it.
+    A real scan's world frame (``world_from_nerf``), depth units or workspace are then most likely wrong.
+    Warns when fewer than half of the views see the box."""
     hint = ("the poses must be in the robot base frame W in metres (transforms.json `world_from_nerf` maps "
-            "them there; `f3rm-drake align --data DIR --scale auto` finds one from the depth), and the workspace "
-            "is the paper's unless ground_truth.json gives one (docs/scan.md)")
+            "them there; `f3rm-drake align --data DIR` finds one from the depth or the point cloud), and the "
+            "workspace is the paper's unless ground_truth.json gives one (docs/scan.md)")
     intr = dataset.intrinsics
     cells = OccupancyGrid(torch.as_tensor(box, dtype=torch.float32), (8, 8, 8))
     whole_image = [np.ones((intr.height, intr.width), dtype=bool)]
@@ -101,6 +101,12 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
     if seeing < len(dataset) / 2:
         warnings.warn(f"only {seeing} of the {len(dataset)} views of scan {dataset.root} see the field's box")
     if not dataset.has_depth:
+        if dataset.point_cloud is not None:
+            pts = dataset.point_cloud.load()[0]
+            share = ((pts >= box[0]) & (pts <= box[1])).all(1).mean()
+            if share < MIN_DEPTH_IN_BOX:
+                raise ValueError(f"only {100 * share:.1f} % of the points of the point cloud "
+                                 f"{dataset.point_cloud.path} lie in the field's box {box_text}: {hint}")
         return
     inside, depths = 0, []
     for i, frame in enumerate(dataset.frames):
