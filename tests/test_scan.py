@@ -140,6 +140,10 @@ def test_decoded_files_are_read_once_within_the_budget_and_handed_out_read_only(
         for view in (ds, registered):
             np.testing.assert_array_equal(getattr(view, name)(i), arr)
     assert len(decodes) == len(first), "a file was decoded again"
+    from f3rm_drake.fields.training import build_fusion_field, field_bounds
+
+    build_fusion_field(ds, list(range(len(ds))), "density", None, field_bounds(ds), steps=0, progress=False)
+    assert len(decodes) == len(first) and ds.decoded.used_bytes == 0  # let go before distillation (no reads)
 
     # a budget of frame 0's image and depth keeps just those; the rest is decoded on every read
     budget = first["load_image", 0].nbytes + first["load_depth", 0].nbytes

@@ -140,6 +140,11 @@ class DecodedFiles:
                              f"not {value!r}")
         return cls(int(mb * 2**20))
 
+    def clear(self) -> None:
+        """Lets go of every kept file (a stage that reads no more of them frees their memory for the next)."""
+        self._arrays.clear()
+        self.used_bytes = 0
+
     def get(self, kind: str, i: int, read: Callable[[], np.ndarray]) -> np.ndarray:
         """File ``kind`` of frame ``i``: kept, or ``read()`` (and kept if it fits)."""
         arr = self._arrays.get((kind, i))

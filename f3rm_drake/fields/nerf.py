@@ -279,6 +279,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     poses = PoseRefinement(torch.as_tensor(X_WCs)).to(device)
     field.trainable.copy_(seen_cells(field.occupancy, X_WCs, intr, masks, field.near_plane))
     field.occupancy.occupied &= field.trainable
+    del masks
+    dataset.decoded.clear()  # training reads no files: their memory goes to it
     params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
     opt = make_optimizer(params, cfg.lr)
     pose_opt = make_optimizer(poses.parameters(), cfg.pose_lr) if cfg.pose_refinement else None

@@ -162,6 +162,7 @@ def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, fe
                                            cfg.samples_per_ray, cfg.depth_window)
         terms.append(DistillTerm("feature", pts, f_rays.targets, field.feature))
         params += list(field.feature_head.parameters())
+    dataset.decoded.clear()  # distillation reads no files: their memory goes to it
     distill(params, terms, steps if steps is not None else cfg.steps, cfg.rays_per_batch, cfg.lr, device,
             progress, desc="fusion heads", seed=seed)
     return field
