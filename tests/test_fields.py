@@ -335,8 +335,9 @@ def test_inconsistent_inputs_fail_before_training(scan, features, tmp_path, monk
     # an image of another size
     s = _copy_scan(scan, tmp_path / "size")
     cv2.imwrite(str(s / "images" / "frame_00003.png"), np.zeros((45, 80, 3), np.uint8))
-    with pytest.raises(ValueError, match="80x45 but the scan's intrinsics say 160x90"):
-        train_field(s, features, "fusion", progress=False)
+    cv2.imwrite(str(s / "images" / "frame_00007.png"), np.zeros((20, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="frame_00003.png is 80x45 but the scan's intrinsics say 160x90"):
+        train_field(s, features, "fusion", progress=False)  # the first bad frame, though read in threads
     # a non-rigid and a non-finite pose
     s = _copy_scan(scan, tmp_path / "pose")
     _edit_transforms(s, lambda m: m["frames"][2]["transform_matrix"][0].__setitem__(0, 2.0))

@@ -28,8 +28,10 @@ scans, supply it for real scans).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
+import threading
 from pathlib import Path
 from typing import Any, Callable
 
@@ -126,6 +128,7 @@ class DecodedFiles:
         self.budget_bytes = int(budget_bytes)
         self.used_bytes = 0
         self._arrays: dict[tuple[str, int], np.ndarray] = {}
+        self._lock = threading.Lock()  # ``validate_images`` reads frames in threads
 
     @classmethod
     def from_environment(cls) -> "DecodedFiles":
@@ -142,17 +145,19 @@ class DecodedFiles:
 
     def clear(self) -> None:
         """Lets go of every kept file (a stage that reads no more of them frees their memory for the next)."""
-        self._arrays.clear()
-        self.used_bytes = 0
+        with self._lock:
+            self._arrays.clear()
+            self.used_bytes = 0
 
     def get(self, kind: str, i: int, read: Callable[[], np.ndarray]) -> np.ndarray:
         """File ``kind`` of frame ``i``: kept, or ``read()`` (and kept if it fits)."""
         arr = self._arrays.get((kind, i))
         if arr is None:
             arr = read_only(read())
-            if self.used_bytes + arr.nbytes <= self.budget_bytes:
-                self._arrays[(kind, i)] = arr
-                self.used_bytes += arr.nbytes
+            with self._lock:
+                if (kind, i) not in self._arrays and self.used_bytes + arr.nbytes <= self.budget_bytes:
+                    self._arrays[(kind, i)] = arr
+                    self.used_bytes += arr.nbytes
         return arr
 
 
@@ -368,14 +373,23 @@ class ScanDataset:
         lens = self.frames[i].lens
         return img if lens is None else resample(img, lens, self.intrinsics, interpolation)
 
-    def validate_images(self, progress: bool = False) -> None:
-        """Reads every image once and fails with a clear message on a size mismatch."""
-        for i in tqdm(range(len(self)), desc="checking scan", disable=not progress, leave=False):
+    def validate_images(self, progress: bool = False, threads: int | None = None) -> None:
+        """Reads every image, depth map and mask once (``threads`` frames at a time, default one per CPU
+        up to 8; OpenCV decodes without the GIL) and fails with a clear message on a size mismatch."""
+        def read_frame(i: int) -> None:
             self.load_image(i)
             if self.frames[i].depth_path is not None:
                 self.load_depth(i)
             if self.frames[i].mask_path is not None:
                 self.load_mask(i)
+
+        pool = concurrent.futures.ThreadPoolExecutor(threads or min(8, os.cpu_count() or 1))
+        try:  # results come in frame order: the first bad frame raises, and the frames not begun are dropped
+            for _ in tqdm(pool.map(read_frame, range(len(self))), total=len(self), desc="checking scan",
+                          disable=not progress, leave=False):
+                pass
+        finally:
+            pool.shutdown(cancel_futures=True)
 
     def _check_size(self, img: np.ndarray, path: Path, resizable: bool = False) -> np.ndarray:
         """``img`` if it has the scan's size; a ``resizable`` one (depth: phones' LiDAR maps are smaller
