@@ -74,7 +74,7 @@ class PipelineConfig:
         """The ``FusionConfig`` / ``NerfConfig`` its fields train with (``field_steps`` applied)."""
         from f3rm_drake.fields.training import effective_config
 
-        return effective_config(self.field, self.fusion_config(), self.field_steps)
+        return effective_config(self.field, self.fusion_config(), self.field_steps, self.device)
 
     def hash_backend(self) -> str:
         """The hash grid backend its fields train with on ``device``: tiny-cuda-nn on a GPU that has it."""

@@ -638,6 +638,19 @@ def test_train_command_writes_a_scene(scan, tmp_path):
     assert main(["train", "--data", str(scan), "--teacher", "density", "--out", str(out)]) == 2  # exists
 
 
+def test_a_nerf_trains_with_the_cpu_setting_on_a_cpu_unless_told(scan, tmp_path, capsys):
+    from f3rm_drake.cli import main
+    from f3rm_drake.fields.nerf import CPU_IMAGE_WIDTH, NerfConfig, cpu_config
+    from f3rm_drake.fields.training import effective_config
+
+    on_cpu = effective_config("nerf")
+    assert on_cpu == cpu_config(CPU_IMAGE_WIDTH) and (on_cpu.rays_per_batch, on_cpu.max_image_width) == (1024, 320)
+    assert effective_config("nerf", device="cuda") == NerfConfig()  # the paper's, steps and all
+    assert effective_config("nerf", steps=7).steps == 7 and effective_config("fusion") == FusionConfig()
+    argv = ["train", "--data", str(scan), "--teacher", "density", "--out", str(tmp_path / "x"), "--paper-setting"]
+    assert main(argv) == 2 and "--paper-setting applies to --field nerf" in capsys.readouterr().err
+
+
 def test_a_cached_field_is_loaded_and_retrained_when_its_settings_change(scan, tmp_path):
     import dataclasses
 

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help="training steps (fusion: head distillation steps; nerf: RGB steps)")
     parser.add_argument("--feature-steps", type=int, default=None, help="nerf: feature distillation steps")
+    parser.add_argument("--paper-setting", action="store_true",
+                        help="nerf on a CPU: the paper's setting (4096 rays a step, images up to 640 px; about 9 s a "
+                             "step on 2 cores) instead of the CPU one (nerf.cpu_config at 320 px, ~0.7 s a step)")
     parser.add_argument("--feature-encoding", default="hash", choices=["hash", "frequency"],
                         help="feature head input: hash grid + frequencies (paper) or frequencies only")
     parser.add_argument("--pose-refinement", action="store_true",
@@ -42,11 +45,19 @@ def run(args: argparse.Namespace) -> int:
     from f3rm_drake.fields.encodings import resolve_hash_backend
     from f3rm_drake.fields.fusion import FusionConfig
     from f3rm_drake.fields.heads import frequency_feature_head
-    from f3rm_drake.fields.nerf import NerfConfig
+    from f3rm_drake.fields.nerf import NerfConfig, default_config
 
     resolve_hash_backend(args.hash_backend, args.device)  # an unusable backend fails before any work
-    config = (FusionConfig if args.field == "fusion" else NerfConfig)(pose_refinement=args.pose_refinement,
-                                                                      hash_backend=args.hash_backend)
+    if args.paper_setting and args.field != "nerf":
+        raise ValueError("--paper-setting applies to --field nerf (fusion has one setting)")
+    if args.field == "fusion":
+        config = FusionConfig()
+    else:
+        config = NerfConfig() if args.paper_setting else default_config(args.device)
+        if config != NerfConfig():
+            print(f"nerf on the CPU: images {config.max_image_width} px wide, {config.rays_per_batch} rays a step "
+                  "(nerf.cpu_config); --paper-setting for the paper's")
+    config = dataclasses.replace(config, pose_refinement=args.pose_refinement, hash_backend=args.hash_backend)
     if args.feature_encoding == "frequency":
         config = dataclasses.replace(config, feature_head=frequency_feature_head())
     if args.feature_steps is not None:

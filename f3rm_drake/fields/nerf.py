@@ -85,6 +85,16 @@ def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
         **overrides)
 
 
+#: RGB supervision width of the CPU setting (``default_config``): 28 dB and 1 cm by step 300 (docs/fields.md)
+CPU_IMAGE_WIDTH = 320
+
+
+def default_config(device: str | torch.device = "cpu") -> NerfConfig:
+    """What a nerf trains with unless told otherwise: the paper's ``NerfConfig`` on a GPU, ``cpu_config`` at
+    ``CPU_IMAGE_WIDTH`` on a CPU (the paper's setting takes about 9 s a step on a 2-core CPU)."""
+    return cpu_config(CPU_IMAGE_WIDTH) if torch.device(device).type == "cpu" else NerfConfig()
+
+
 def device_config(device: str | torch.device, max_image_width: int, **overrides: Any) -> NerfConfig:
     """``cpu_config`` on a CPU, else the paper's ``NerfConfig``, at ``max_image_width`` (the benchmarks' choice)."""
     if torch.device(device).type == "cpu":

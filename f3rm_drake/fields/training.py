@@ -287,15 +287,17 @@ def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray])
     return report
 
 
-def effective_config(field: str, config: Any = None, steps: int | None = None) -> Any:
-    """The settings a ``train_field`` call trains with: ``config`` (default: the kind's) with ``steps`` applied."""
+def effective_config(field: str, config: Any = None, steps: int | None = None,
+                     device: str | torch.device = "cpu") -> Any:
+    """The settings a ``train_field`` call trains with: ``config`` (default: the kind's, for a nerf
+    ``nerf.default_config(device)``) with ``steps`` applied."""
     if config is None:
         if field == "fusion":
             config = FusionConfig()
         else:
-            from f3rm_drake.fields.nerf import NerfConfig
+            from f3rm_drake.fields.nerf import default_config
 
-            config = NerfConfig()
+            config = default_config(device)
     return dataclasses.replace(config, steps=steps) if steps is not None else config
 
 
@@ -351,7 +353,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     t0 = time.perf_counter()
     if field == "fusion" and resume:
         raise ValueError("--resume applies to the nerf field only (fusion builds in seconds)")
-    cfg = effective_config(field, config)
+    cfg = effective_config(field, config, device=device)
     # every view, the held-out ones too: they are evaluated at their registered poses
     refined = register_views(dataset, box, cfg.registration, progress) \
         if cfg.pose_refinement and dataset.has_depth else None
@@ -376,7 +378,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
                                "revision": TRAINING_REVISION[field],
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
                                "device": str(device), "hash_backend": resolve_hash_backend(cfg.hash_backend, device)}
-    metrics["config"] = dataclasses.asdict(effective_config(field, config, steps))
+    metrics["config"] = dataclasses.asdict(effective_config(field, config, steps, device))
     if result.refined_poses:
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
