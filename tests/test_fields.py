@@ -574,6 +574,8 @@ def test_nerf_leaves_unseen_cells_empty_and_keeps_its_near_plane(scan, features,
 
 
 def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
+    import dataclasses
+
     import f3rm_drake.fields.nerf as nerf
 
     cfg = nerf.NerfConfig(**{**TINY_NERF, "rays_per_batch": 64, "background": "random", "warmup_steps": 2,
@@ -593,6 +595,10 @@ def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
         train_field(scan, "density", "nerf", out=out, config=cfg, progress=False, evaluate=False)
     ckpt = tmp_path / ".scene.checkpoint.pt"
     assert ckpt.is_file() and not out.exists()
+    other = dataclasses.replace(cfg, rays_per_batch=32, steps=12)  # more steps may resume; other rays may not
+    with pytest.raises(ValueError, match=r"trained with other settings \(rays_per_batch\)"):
+        train_field(scan, "density", "nerf", out=out, config=other, progress=False, evaluate=False, resume=True)
+    assert ckpt.is_file()
     calls["n"] = -100
     train_field(scan, "density", "nerf", out=out, config=cfg, progress=False, evaluate=False, resume=True)
     assert calls["n"] == -100 + 4  # steps 4..7 only

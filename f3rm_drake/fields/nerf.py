@@ -255,7 +255,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
 
     ``on_step(step, field)`` is called after every stage-1 step (e.g. held-out metrics in a benchmark).
     """
-    cfg = config or NerfConfig()
+    cfg = config or default_config(device)
     steps = cfg.steps if steps is None else steps
     device = torch.device(device)
     torch.manual_seed(seed)
@@ -300,6 +300,10 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if ckpt is None or not ckpt.is_file():
             raise FileNotFoundError(f"no checkpoint to resume from ({ckpt}); train without --resume")
         state = torch.load(ckpt, map_location=device, weights_only=False)
+        changed = sorted(k for k, v in _resumable_settings(cfg).items() if state.get("settings", {}).get(k, v) != v)
+        if changed:
+            raise ValueError(f"checkpoint {ckpt} was trained with other settings ({', '.join(changed)}): resume with "
+                             "the ones it started with (the same flags), or train afresh without --resume")
         field.load_state_dict(state["field"])
         field.occupancy_alpha.copy_(state["occupancy_alpha"])
         poses.load_state_dict(state["poses"])
@@ -344,8 +348,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             on_step(step + 1, field)
         if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
             buf = io.BytesIO()
-            torch.save({"step": step + 1, "field": field.state_dict(), "occupancy_alpha": field.occupancy_alpha,
-                        "poses": poses.state_dict(), "rng": gen.get_state(),
+            torch.save({"step": step + 1, "settings": _resumable_settings(cfg), "field": field.state_dict(),
+                        "occupancy_alpha": field.occupancy_alpha, "poses": poses.state_dict(), "rng": gen.get_state(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
     if steps > 0:
@@ -359,6 +363,11 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     if ckpt is not None and ckpt.is_file():
         ckpt.unlink()
     return field
+
+
+def _resumable_settings(cfg: NerfConfig) -> dict[str, Any]:
+    """The settings a checkpoint records and a resumed run must share: all but the step counts."""
+    return {k: repr(v) for k, v in dataclasses.asdict(cfg).items() if k not in ("steps", "feature_steps")}
 
 
 def _distill_features(field: NerfField, dataset: ScanDataset, frames: list[int], features: FeatureMaps,
