@@ -9,6 +9,7 @@ give the pinhole images (and depth that back-projects where the scene is), and i
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -297,6 +298,11 @@ def test_align_finds_the_table_of_a_scan_without_depth_in_its_point_cloud(tiny_s
     assert points.shape == (3000, 3) and colors.shape == (3000, 3) and colors.dtype == np.uint8
     assert main(["align", "--data", str(s), "--scale", "auto"]) == 2
     assert "scale of its poses cannot be measured" in capsys.readouterr().err
+    assert main(["align", "--data", str(s), "--dry-run"]) == 0
+    heights = re.search(r"the cameras' heights \(([\d.]+)-([\d.]+)\) are in the poses' own unit",
+                        capsys.readouterr().out)
+    truth = (original.poses[:, 2, 3].min(), original.poses[:, 2, 3].max())  # above W's table
+    assert heights and np.allclose(truth, np.array(heights.groups(), float) * unit, rtol=0.02), heights
     assert main(["align", "--data", str(s), "--scale", str(unit)]) == 0
     out = capsys.readouterr().out
     assert "no depth: the table is found in the point cloud" in out and "table plane" in out

@@ -55,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
                   "unit of the poses")
     frame = table_frame(dataset, scale=scale)
     print(frame.summary())
+    if not dataset.has_depth and scale == 1.0:
+        low, high = frame.camera_heights_m
+        print(f"no depth and --scale 1: the cameras' heights ({low:.3g}-{high:.3g}) are in the poses' own unit; "
+              "pass --scale = their true height in metres over these")
     if args.dry_run:
         print("world_from_scan (not written):\n" + np.array2string(frame.world_from_scan, precision=4))
         return 0
