@@ -148,9 +148,17 @@ def pose_scale(dataset: ScanDataset, stride: int = 8, pairs: int = 12) -> float:
         raise ValueError(f"the views of scan {dataset.root} are too close together to tell the scale of its poses")
     lo, hi = logs[max(np.argmin(costs) - 1, 0)], logs[min(np.argmin(costs) + 1, len(logs) - 1)]
     golden = (np.sqrt(5) - 1) / 2
-    for _ in range(30):
-        a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
-        lo, hi = (lo, b) if disagreement(10 ** a) <= disagreement(10 ** b) else (a, hi)
+    a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    cost_a, cost_b = disagreement(10 ** a), disagreement(10 ** b)
+    for _ in range(30):  # one new point a step: the kept inner point is the next interval's other one
+        if cost_a <= cost_b:
+            hi, b, cost_b = b, a, cost_a
+            a = hi - golden * (hi - lo)
+            cost_a = disagreement(10 ** a)
+        else:
+            lo, a, cost_a = a, b, cost_b
+            b = lo + golden * (hi - lo)
+            cost_b = disagreement(10 ** b)
     return float(10 ** ((lo + hi) / 2))
 
 
