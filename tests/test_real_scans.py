@@ -372,3 +372,82 @@ def test_view_draws_a_scans_points_and_box(tiny_scan, tmp_path, capsys):
     assert int(out.split()[0]) > 10_000, out  # the fused depth points of its 12 views
     assert main(["view", "--scan", str(tiny_scan), "--html", str(html), "--query", "a mug"]) == 2
     assert "--query needs --scene" in capsys.readouterr().err
+
+
+def _downscaled_copy(tiny_scan, dst, skip=(3,)):
+    """``tiny_scan`` with nerfstudio's images_2/ and depths_2/ for every frame but ``skip`` (masks full size)."""
+    shutil.copytree(tiny_scan, dst)
+    for folder, full in (("images_2", "images"), ("depths_2", "depth")):
+        (dst / folder).mkdir()
+        for png in sorted((dst / full).glob("*.png")):
+            if int(png.stem.split("_")[1]) not in skip:
+                img = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+                small = cv2.resize(img, (80, 45), interpolation=cv2.INTER_AREA) if full == "images" else img[::2, ::2]
+                cv2.imwrite(str(dst / folder / png.name), small)
+    return dst
+
+
+def test_a_scan_read_downscaled_uses_its_images_n_folders_and_resizes_what_they_lack(tiny_scan, tmp_path):
+    full = ScanDataset.load(tiny_scan)
+    s = _downscaled_copy(tiny_scan, tmp_path / "ns")
+    assert ScanDataset.load(s).downscale == 1  # 160 px wide: nerfstudio too reads the full size
+    ds = ScanDataset.load(s, downscale=2)
+    assert ds.intrinsics == full.intrinsics.scaled(80, 45)
+    assert ds.frames[0].image_path.parent.name == "images_2" and ds.frames[3].image_path.parent.name == "images"
+    assert ds.frames[0].depth_path.parent.name == "depths_2" and ds.frames[0].mask_path.parent.name == "masks"
+    np.testing.assert_array_equal(ds.load_image(0), cv2.resize(full.load_image(0), (80, 45),
+                                                               interpolation=cv2.INTER_AREA))
+    np.testing.assert_array_equal(ds.load_image(3), cv2.resize(full.load_image(3), (80, 45),
+                                                               interpolation=cv2.INTER_AREA))
+    assert ds.load_mask(3).shape == (45, 80)
+    np.testing.assert_array_equal(ds.load_depth(0), full.load_depth(0)[::2, ::2])  # as written to depths_2
+    np.testing.assert_array_equal(ds.load_depth(3), full.load_depth(3)[::2, ::2])  # resized at the nearest pixel
+    cv2.imwrite(str(s / "images_2" / "frame_00005.png"), np.zeros((45, 81, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"frame_00005.png is 81x45 but .* 80x45 \(1/2 of the size"):
+        ds.load_image(5)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="downscale must be a whole number >= 1"):
+            ScanDataset.load(s, downscale=bad)
+
+
+def test_a_large_scan_reads_as_nerfstudio_picks_its_images_n_folder(tiny_scan, tmp_path):
+    s = tmp_path / "large"
+    shutil.copytree(tiny_scan, s)
+    full = ScanDataset.load(tiny_scan).intrinsics
+
+    def times_ten(meta):  # as if taken at 1600x900 (the files are not read here)
+        for key in ("w", "h", "fl_x", "fl_y", "cx", "cy"):
+            meta[key] = meta[key] * 10
+
+    _write_transforms(s, times_ten)
+    assert ScanDataset.load(s).downscale == 1  # no images_2: read at the full size
+    (s / "images_2").mkdir()
+    shutil.copy(s / "images" / "frame_00000.png", s / "images_2")
+    ds = ScanDataset.load(s)
+    assert ds.downscale == 2 and (ds.intrinsics.width, ds.intrinsics.height) == (800, 450)
+    np.testing.assert_allclose([ds.intrinsics.fx, ds.intrinsics.cy], [5 * full.fx, 5 * full.cy])
+    assert ScanDataset.load(s, downscale=1).downscale == 1
+
+
+def test_a_field_trained_downscaled_renders_the_full_size_views(tiny_scan, tmp_path, capsys):
+    from f3rm_drake.cli import main
+    from f3rm_drake.fields.scene import load_field
+    from f3rm_drake.fields.training import evaluate_field, split_frames
+    from f3rm_drake.teachers.cache import CorruptCacheError, load_features
+
+    s = _downscaled_copy(tiny_scan, tmp_path / "ns")
+    shutil.rmtree(s / "features", ignore_errors=True)
+    assert main(["features", "--data", str(s), "--teacher", "sim-oracle", "--downscale", "2", "--no-progress"]) == 0
+    assert "for 80x45 images (read at 1/2 of their size)" in capsys.readouterr().out
+    with pytest.raises(CorruptCacheError, match=r"another --downscale\); rerun `f3rm-drake features .*sim-oracle`"):
+        load_features(s, "sim-oracle")  # the full-size scan
+    out = tmp_path / "scene"
+    assert main(["train", "--data", str(s), "--teacher", "sim-oracle", "--downscale", "2", "--steps", "60",
+                 "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["downscale"] == 2
+    assert metrics["depth_error_median_m"] < 0.005 and metrics["feature_cosine_mean"] > 0.9, metrics
+    full = ScanDataset.load(tiny_scan)  # the field renders the held-out views at their full size too
+    at_full_size = evaluate_field(load_field(out), full, split_frames(len(full))[1], None)
+    # 1.6 mm; 4.2 mm with the principal point half a (small) pixel off, 9.3 mm one pixel off
+    assert at_full_size["depth_error_median_m"] < 0.003, at_full_size

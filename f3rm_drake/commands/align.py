@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from f3rm_drake.commands import add_downscale_argument
+
 HELP = ("find a world frame for a real scan from its depth, or without depth from its point cloud (nerfstudio's "
         "ply_file_path): z up from the table plane, the objects at the workspace centre; written as "
         "world_from_nerf in its transforms.json")
@@ -27,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(from the depth, e.g. for COLMAP's poses; the depth's estimate is printed either way). "
                              "Without depth: the cameras' true height above the table over the height printed "
                              "at --scale 1")
+    add_downscale_argument(parser)
     parser.add_argument("--dry-run", action="store_true", help="print the frame, write nothing")
 
 
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from f3rm_drake.data.alignment import pose_scale, table_frame, write_world_from_nerf
     from f3rm_drake.data.scan import ScanDataset
 
-    dataset = ScanDataset.load(args.data)
+    dataset = ScanDataset.load(args.data, downscale=args.downscale)
     if dataset.has_depth:
         estimate = pose_scale(dataset)
         scale = estimate if args.scale == "auto" else args.scale

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from f3rm_drake.commands import add_downscale_argument
+
 HELP = ("compute a teacher's dense features of a scan into <scan>/features/<teacher>/ (fp16, cached; "
         "'sim-oracle' is PRIVILEGED simulation ground truth)")
 
@@ -12,6 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="scan directory (from `f3rm-drake scan`)")
     parser.add_argument("--teacher", required=True,
                         help="teacher name (see `f3rm-drake teachers`), e.g. clip-vit-l14-336, sim-oracle")
+    add_downscale_argument(parser)
     parser.add_argument("--checkpoint", default=None,
                         help="local weights file or directory (else $F3RM_<TEACHER>_CHECKPOINT, "
                              "$F3RM_WEIGHTS_DIR, the Hugging Face cache)")
@@ -29,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from f3rm_drake.data.scan import ScanDataset
     from f3rm_drake.teachers import extract_features, get_spec
 
     if args.threads:
@@ -37,10 +41,12 @@ def run(args: argparse.Namespace) -> int:
     if spec.privileged:
         print(f"note: {args.teacher} is PRIVILEGED: it reads the simulator's ground-truth labels "
               "(an upper bound, not a perception model)")
-    fm = extract_features(args.data, args.teacher, batch_size=args.batch_size, progress=not args.no_progress,
+    scan = ScanDataset.load(args.data, cache_mb=0, downscale=args.downscale)  # each image is read once
+    fm = extract_features(scan, args.teacher, batch_size=args.batch_size, progress=not args.no_progress,
                           device=args.device, dtype=args.dtype, checkpoint=args.checkpoint,
                           random_init=args.random_init)
     n, hf, wf, d = fm.features.shape
+    read_at = f" (read at 1/{scan.downscale} of their size)" if scan.downscale > 1 else ""
     print(f"{args.teacher}: {n} frames of {wf}x{hf} cells x {d} (fp16) for {fm.image_size[0]}x"
-          f"{fm.image_size[1]} images in {args.data}/features/{args.teacher}/")
+          f"{fm.image_size[1]} images{read_at} in {args.data}/features/{args.teacher}/")
     return 0

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from f3rm_drake.commands import add_downscale_argument
+
 HELP = ("Train a feature field (fusion: TSDF + distilled heads, needs depth; nerf: hash-grid NeRF "
         "then a distilled feature field) on a scan and write a scene directory.")
 
@@ -15,6 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--teacher", required=True,
                         help="teacher whose cached features to distil (see `f3rm-drake teachers`), "
                              "or a baseline: density, rgb, intermediate")
+    add_downscale_argument(parser)
     parser.add_argument("--field", default="fusion", choices=["fusion", "nerf"], help="field kind")
     parser.add_argument("--out", required=True, type=Path, help="scene directory to write")
     parser.add_argument("--steps", type=int, default=None,
@@ -65,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--feature-steps applies to --field nerf; use --steps for fusion")
         config = dataclasses.replace(config, feature_steps=args.feature_steps)
     field = train_field(args.data, args.teacher, args.field, steps=args.steps, device=args.device, out=args.out,
-                        config=config, resume=args.resume)
+                        config=config, resume=args.resume, downscale=args.downscale)
     shown = {k: v for k, v in field.metrics.items() if k not in ("config", "heldout_frames")}
     if "pose_refinement" in shown:  # the poses themselves are in metrics.json
         shown["pose_refinement"] = {k: v for k, v in shown["pose_refinement"].items() if k != "refined_X_WC"}

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from f3rm_drake.commands import add_downscale_argument
+
 HELP = ("Write a self-contained Meshcat page of a scene directory: the field's surface points coloured by "
         "RGB, by a PCA of the features, and by similarity to a text query (teachers with text); or of a scan "
         "(--scan): its depth points (or its point cloud file), cameras and the field's box, to check a real scan's "
@@ -20,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                 "points, cameras and the field's box")
     parser.add_argument("--html", required=True, type=Path, help="HTML file to write")
     parser.add_argument("--query", default=None, help="text query for a similarity heatmap")
+    add_downscale_argument(parser)
     parser.add_argument("--voxel", type=float, default=0.0075, help="point spacing (m)")
     parser.add_argument("--device", default="cpu", help="torch device")
 
@@ -51,7 +54,7 @@ def _scan_page(args: argparse.Namespace) -> int:
 
     if args.query:
         raise ValueError("--query needs --scene (a trained field), not --scan")
-    ds = ScanDataset.load(args.scan, cache_mb=0)  # each file is read once
+    ds = ScanDataset.load(args.scan, cache_mb=0, downscale=args.downscale)  # each file is read once
     if ds.has_depth:
         views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0),
                              ds.intrinsics, crop=False) for i in range(len(ds))]

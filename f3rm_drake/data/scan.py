@@ -24,6 +24,12 @@ point cloud in the poses' frame, e.g. COLMAP's sparse points, ``sparse_pc.ply``)
 and ``world_from_nerf`` (4x4, rigid or with a uniform scale, e.g. for COLMAP's units: maps the
 nerfstudio world of the poses to the robot base frame W, in metres; identity for simulated
 scans, supply it for real scans).
+
+Downscaled copies (nerfstudio's ``images_N/``, ``depths_N/`` and ``masks_N/``, as ``ns-process-data`` writes
+them for N = 2, 4, 8): ``ScanDataset.load(root, downscale=N)`` reads a scan at 1/N of its resolution (the
+intrinsics scaled by 1/N, the size truncated, as nerfstudio does), each file from its ``_N`` folder where it
+is there and else resized from the full-size one. By default, as nerfstudio, the factor is the smallest one
+of the existing ``images_N`` folders that brings the long side under 1600 px (1 without such folders).
 """
 
 from __future__ import annotations
@@ -52,6 +58,9 @@ DEPTH_SCALE = 0.001  # metres per unit in 16-bit depth PNGs
 #: Environment variable: MB of decoded files each ``ScanDataset`` keeps (``DecodedFiles``); 0 keeps none.
 CACHE_MB_ENV = "F3RM_DRAKE_SCAN_CACHE_MB"
 DEFAULT_CACHE_MB = 2048
+#: nerfstudio's folders of downscaled files, by the transforms.json key of the full-size one
+DOWNSCALED_FOLDERS = {"file_path": "images_", "depth_file_path": "depths_", "mask_path": "masks_"}
+MAX_AUTO_RESOLUTION = 1600  # nerfstudio's automatic downscale keeps the long side under this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,6 +216,7 @@ class ScanDataset:
         ground_truth: dict[str, Any] | None = None,
         decoded: DecodedFiles | None = None,
         point_cloud: PointCloudFile | None = None,
+        downscale: int = 1,
     ) -> None:
         self.root = Path(root)
         self.intrinsics = intrinsics
@@ -216,6 +226,7 @@ class ScanDataset:
         #: decoded files, shared by ``with_poses`` views; ``DecodedFiles.from_environment()`` by default
         self.decoded = DecodedFiles.from_environment() if decoded is None else decoded
         self.point_cloud = point_cloud  # nerfstudio's ply_file_path, if given
+        self.downscale = downscale  # the scan's files are read at 1/downscale of the size transforms.json gives
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -242,14 +253,15 @@ class ScanDataset:
         frames = [dataclasses.replace(f, X_WC=np.asarray(poses[i], dtype=float)) if i in poses else f
                   for i, f in enumerate(self.frames)]
         return ScanDataset(self.root, self.intrinsics, frames, self.depth_scale, self.ground_truth, self.decoded,
-                           self.point_cloud)
+                           self.point_cloud, self.downscale)
 
     @classmethod
-    def load(cls, root: str | Path, cache_mb: float | None = None) -> "ScanDataset":
+    def load(cls, root: str | Path, cache_mb: float | None = None, downscale: int | None = None) -> "ScanDataset":
         """Reads and checks ``root/transforms.json``; raises ValueError on bad content.
 
         ``cache_mb``: MB of decoded files to keep (``DecodedFiles``; default ``$F3RM_DRAKE_SCAN_CACHE_MB``
-        or 2048; 0 for a single pass over the files)."""
+        or 2048; 0 for a single pass over the files). ``downscale``: read the scan at 1/N of its size
+        (module docstring; default: nerfstudio's choice among the existing ``images_N`` folders)."""
         root = Path(root)
         meta = read_json(root / TRANSFORMS, "scan transforms file")
         where = str(root / TRANSFORMS)
@@ -265,6 +277,9 @@ class ScanDataset:
         camera_keys = ("w", "h") + INTRINSIC_KEYS + DISTORTION_KEYS
         shared = {k: meta[k] for k in camera_keys if k in meta}
         cameras = [{**shared, **{k: fr[k] for k in camera_keys if k in fr}} for fr in raw_frames]
+        factor = _downscale_factor(root, raw_frames[0], cameras[0], downscale, where)
+        if factor > 1:
+            shared, cameras = _downscaled(shared, factor), [_downscaled(c, factor) for c in cameras]
         lenses = [Lens.from_json(model, c, f"{where} frame {i}") for i, c in enumerate(cameras)]
         intr = _scan_intrinsics(shared, cameras, lenses, where)
         frames = []
@@ -287,6 +302,9 @@ class ScanDataset:
                     paths[key] = None
                     continue
                 p = root / fr[key]
+                if factor > 1 and key in DOWNSCALED_FOLDERS:  # nerfstudio's copy, else the full-size file resized
+                    small = root / f"{DOWNSCALED_FOLDERS[key]}{factor}" / p.name
+                    p = small if small.is_file() else p
                 if not p.is_file():
                     raise FileNotFoundError(f"frame {i}: {key} {p} does not exist")
                 paths[key] = p
@@ -304,12 +322,13 @@ class ScanDataset:
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
         decoded = DecodedFiles.from_environment() if cache_mb is None else DecodedFiles(int(cache_mb * 2**20))
         return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt, decoded,
-                   point_cloud)
+                   point_cloud, factor)
 
     def load_image(self, i: int) -> np.ndarray:
         """RGB image ``i`` as (H, W, 3) uint8 (read-only, as every ``load_*`` array: copy it to edit)."""
         return self.decoded.get("image", i, lambda: cv2.cvtColor(
-            self._read(i, self.frames[i].image_path, cv2.IMREAD_COLOR, "image", cv2.INTER_LINEAR), cv2.COLOR_BGR2RGB))
+            self._read(i, self.frames[i].image_path, cv2.IMREAD_COLOR, "image", cv2.INTER_LINEAR, cv2.INTER_AREA),
+            cv2.COLOR_BGR2RGB))
 
     def load_depth(self, i: int) -> np.ndarray:
         """Depth image ``i`` as (H, W) float32 metres; 0 where there is no return.
@@ -322,7 +341,7 @@ class ScanDataset:
 
     def _read_depth(self, i: int) -> np.ndarray:
         depth = self._read(i, self.frames[i].depth_path, cv2.IMREAD_UNCHANGED, "depth",
-                           resizable=True).astype(np.float32)
+                           any_size=True).astype(np.float32)
         return np.nan_to_num(depth * self.depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
 
     def load_masked_depth(self, i: int) -> np.ndarray:
@@ -354,9 +373,10 @@ class ScanDataset:
         return mask
 
     def _read(self, i: int, path: Path, flags: int, what: str, interpolation: int = cv2.INTER_NEAREST,
-              resizable: bool = False) -> np.ndarray:
-        """Reads one file of frame ``i``, checks it decodes and has the scan's size (or, ``resizable``,
-        its aspect ratio), and resamples it onto the scan's pinhole camera if the frame has its own lens."""
+              shrink: int = cv2.INTER_NEAREST, any_size: bool = False) -> np.ndarray:
+        """Reads one file of frame ``i``, checks it decodes and has the scan's size (``_check_size``: resized
+        with ``shrink``), and resamples it onto the scan's pinhole camera (``interpolation``) if the frame has
+        its own lens."""
         if path.suffix == ".npy":
             try:
                 img = np.load(path, allow_pickle=False)
@@ -369,7 +389,7 @@ class ScanDataset:
             img = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)  # as stored, as nerfstudio reads it
             if img is None:
                 raise ValueError(f"cannot read {what} {path}")
-        img = self._check_size(img, path, resizable)
+        img = self._check_size(img, path, shrink, any_size)
         lens = self.frames[i].lens
         return img if lens is None else resample(img, lens, self.intrinsics, interpolation)
 
@@ -391,17 +411,51 @@ class ScanDataset:
         finally:
             pool.shutdown(cancel_futures=True)
 
-    def _check_size(self, img: np.ndarray, path: Path, resizable: bool = False) -> np.ndarray:
-        """``img`` if it has the scan's size; a ``resizable`` one (depth: phones' LiDAR maps are smaller
-        than their photos) of the same aspect ratio resized to it at the nearest pixel, as nerfstudio does."""
+    def _check_size(self, img: np.ndarray, path: Path, shrink: int = cv2.INTER_NEAREST,
+                    any_size: bool = False) -> np.ndarray:
+        """``img`` if it has the scan's size; else resized to it (``shrink``; depth at the nearest pixel)
+        when it is the full-size file of a downscaled scan, or, ``any_size`` (depth: phones' LiDAR maps are
+        smaller than their photos), of the same aspect ratio, as nerfstudio does."""
         h, w = img.shape[:2]
         W, H = self.intrinsics.width, self.intrinsics.height
         if (w, h) == (W, H):
             return img
-        if resizable and abs(w / h - W / H) <= 0.01 * W / H:
-            return cv2.resize(img, (W, H), interpolation=cv2.INTER_NEAREST)
-        raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say {W}x{H}"
-                         + (" (depth may be smaller, with the same aspect ratio)" if resizable else ""))
+        full_size = self.downscale > 1 and (w // self.downscale, h // self.downscale) == (W, H)
+        if full_size or (any_size and abs(w / h - W / H) <= 0.01 * W / H):
+            return cv2.resize(img, (W, H), interpolation=shrink)
+        scale = f" (1/{self.downscale} of the size transforms.json gives)" if self.downscale > 1 else ""
+        raise ValueError(f"{path} is {w}x{h} but the scan's intrinsics say {W}x{H}{scale}"
+                         + (" (depth may be smaller, with the same aspect ratio)" if any_size else ""))
+
+
+def _downscale_factor(root: Path, first_frame: dict[str, Any], first_camera: dict[str, Any],
+                      downscale: int | None, where: str) -> int:
+    """``downscale`` checked, or by default nerfstudio's: halved while the long side is at least 1600 px
+    and the next ``images_N`` folder holds the first frame's image."""
+    if downscale is not None:
+        if isinstance(downscale, bool) or not isinstance(downscale, (int, np.integer)) or downscale < 1:
+            raise ValueError(f"downscale must be a whole number >= 1, not {downscale!r}")
+        return int(downscale)
+    if "w" not in first_camera or "h" not in first_camera or first_frame.get("file_path") is None:
+        return 1  # the checks after say what is missing
+    long_side, factor = max(int(first_camera["w"]), int(first_camera["h"])), 1
+    name = Path(first_frame["file_path"]).name
+    while long_side / factor >= MAX_AUTO_RESOLUTION and (
+            root / f"{DOWNSCALED_FOLDERS['file_path']}{2 * factor}" / name).is_file():
+        factor *= 2
+    return factor
+
+
+def _downscaled(camera: dict[str, Any], factor: int) -> dict[str, Any]:
+    """nerfstudio keys of a camera read at 1/``factor`` of its size: size truncated, intrinsics scaled."""
+    out = dict(camera)
+    for key in ("w", "h"):
+        if key in out:
+            out[key] = int(out[key]) // factor
+    for key in INTRINSIC_KEYS:
+        if key in out:
+            out[key] = float(out[key]) / factor
+    return out
 
 
 def _scan_intrinsics(shared: dict[str, Any], cameras: list[dict[str, Any]], lenses: list[Lens],

@@ -121,7 +121,7 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
                          f"unit); {hint}")
 
 
-def _resolve_teacher(scan_dir: Path, teacher: str | FeatureMaps) -> tuple[str, FeatureMaps | None]:
+def _resolve_teacher(dataset: ScanDataset, teacher: str | FeatureMaps) -> tuple[str, FeatureMaps | None]:
     if isinstance(teacher, FeatureMaps):
         return teacher.teacher, teacher
     if teacher in BASELINE_TEACHERS:
@@ -130,7 +130,7 @@ def _resolve_teacher(scan_dir: Path, teacher: str | FeatureMaps) -> tuple[str, F
         from f3rm_drake.teachers import load_features
     except ImportError as e:
         raise RuntimeError("f3rm_drake.teachers.load_features is not available; pass FeatureMaps instead") from e
-    return teacher, load_features(scan_dir, teacher)
+    return teacher, load_features(dataset, teacher)
 
 
 def _baseline_dim(teacher: str, intermediate_dim: int) -> int:
@@ -330,21 +330,23 @@ def _with_defaults(recorded: dict, defaults: dict) -> dict:
 def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
                 device: str | torch.device = "cpu", out: str | Path | None = None, *,
                 config: Any = None, resume: bool = False, progress: bool = True,
-                bounds: np.ndarray | None = None, evaluate: bool = True, seed: int = 0) -> BoundedField:
+                bounds: np.ndarray | None = None, evaluate: bool = True, seed: int = 0,
+                downscale: int | None = None) -> BoundedField:
     """Trains a field on a scan and (with ``out``) writes its scene directory.
 
     ``teacher``: a teacher registry name (features from ``teachers.load_features``),
     a baseline name (``density``, ``rgb``, ``intermediate``), or ``FeatureMaps``.
     ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: a ``FusionConfig``
-    or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint.
+    or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint. ``downscale``: read
+    the scan at 1/N of its size (``ScanDataset.load``; default: nerfstudio's ``images_N`` choice).
     With pose refinement (either config's ``pose_refinement``) the refined poses go to the
     metrics. On a scan with depth every view is registered first (``data.registration``; a nerf then trains
     on the registered poses without its own SO3xR3 refinement) and the field is evaluated at the registered
     poses; a nerf on a scan without depth refines its training poses by SO3xR3 while it trains.
     """
     scan_dir = Path(scan_dir)
-    dataset = ScanDataset.load(scan_dir)
-    teacher_name, features = _resolve_teacher(scan_dir, teacher)
+    dataset = ScanDataset.load(scan_dir, downscale=downscale)
+    teacher_name, features = _resolve_teacher(dataset, teacher)
     validate_inputs(dataset, field, features, progress)
     train, held = split_frames(len(dataset))
     box = np.asarray(bounds, dtype=float) if bounds is not None else field_bounds(dataset)
@@ -377,6 +379,7 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
                                "revision": TRAINING_REVISION[field],
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
+                               "downscale": dataset.downscale,
                                "device": str(device), "hash_backend": resolve_hash_backend(cfg.hash_backend, device)}
     metrics["config"] = dataclasses.asdict(effective_config(field, config, steps, device))
     if result.refined_poses:

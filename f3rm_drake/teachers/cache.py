@@ -105,25 +105,30 @@ def _feature_maps(meta: dict, arr: np.ndarray) -> FeatureMaps:
                        int(meta["feature_dim"]), tuple(meta["image_size"]))
 
 
-def load_features(scan_dir: str | Path, teacher_name: str, check: bool = True) -> FeatureMaps:
-    """The cached features of ``teacher_name`` for the scan (read-only memmap).
+def load_features(scan_dir: str | Path | ScanDataset, teacher_name: str, check: bool = True) -> FeatureMaps:
+    """The cached features of ``teacher_name`` for the scan (a directory, or a ``ScanDataset`` as loaded,
+    e.g. downscaled) as a read-only memmap.
 
     FileNotFoundError when there is no cache (with the command that makes
     one); CorruptCacheError when it is damaged (``check`` verifies the
-    checksum) or when the scan's content changed since it was computed.
+    checksum) or when the scan's content changed since it was computed
+    (or it was computed at another ``downscale``).
     """
     get_spec(teacher_name)
-    directory = cache_dir(scan_dir, teacher_name)
+    scan = scan_dir if isinstance(scan_dir, ScanDataset) else ScanDataset.load(scan_dir, cache_mb=0)
+    directory = cache_dir(scan.root, teacher_name)
+    rerun = f"`f3rm-drake features --data {scan.root} --teacher {teacher_name}{_downscale_flag(scan)}`"
     if not (directory / META_FILE).is_file():
-        raise FileNotFoundError(f"no cached {teacher_name!r} features in {directory}; run "
-                                f"`f3rm-drake features --data {scan_dir} --teacher {teacher_name}`")
+        raise FileNotFoundError(f"no cached {teacher_name!r} features in {directory}; run {rerun}")
     meta, arr = _read_cache(directory, check=check)
-    scan = ScanDataset.load(scan_dir)
     if meta["key"].get("content") != content_digest(scan, get_spec(teacher_name)):
-        raise CorruptCacheError(f"{directory} was computed from different scan content (images or "
-                                f"labels changed); rerun `f3rm-drake features --data {scan_dir} "
-                                f"--teacher {teacher_name}`")
+        raise CorruptCacheError(f"{directory} was computed from different scan content (images or labels "
+                                f"changed, or another --downscale); rerun {rerun}")
     return _feature_maps(meta, arr)
+
+
+def _downscale_flag(scan: ScanDataset) -> str:
+    return f" --downscale {scan.downscale}" if scan.downscale > 1 else ""
 
 
 def extract_features(scan_dir: str | Path, teacher, batch_size: int | None = None,
