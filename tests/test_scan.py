@@ -167,6 +167,31 @@ def test_decoded_files_are_read_once_within_the_budget_and_handed_out_read_only(
         ScanDataset.load(tiny_scan)
 
 
+def test_the_threaded_check_names_the_first_bad_frame_though_a_later_one_fails_sooner(tiny_scan, monkeypatch):
+    import time
+
+    read = ScanDataset.load_image
+    started = []
+
+    def frame_3_fails_late(self, i):
+        started.append(i)
+        if i == 3:
+            time.sleep(0.3)
+            raise ValueError("frame 3 is bad")
+        if i == 7:  # begun while frame 3 sleeps (4 threads), fails at once
+            raise ValueError("frame 7 is bad")
+        return read(self, i)
+
+    monkeypatch.setattr(ScanDataset, "load_image", frame_3_fails_late)
+    with pytest.raises(ValueError, match="frame 3 is bad"):
+        ScanDataset.load(tiny_scan, cache_mb=0).validate_images(threads=4)
+    assert 7 in started
+    started.clear()
+    monkeypatch.setattr(ScanDataset, "load_image", lambda self, i: started.append(i) or read(self, i))
+    ScanDataset.load(tiny_scan, cache_mb=0).validate_images(threads=4)
+    assert sorted(started) == list(range(12))
+
+
 def test_every_object_is_seen_in_at_least_20_of_50_views(tiny_scan, tmp_path):
     out = run_scan(tiny_scan / "scene", tmp_path / "scan50", views=50, width=128, height=72, progress=False)
     ds = ScanDataset.load(out)
