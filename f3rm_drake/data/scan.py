@@ -277,7 +277,7 @@ class ScanDataset:
         camera_keys = ("w", "h") + INTRINSIC_KEYS + DISTORTION_KEYS
         shared = {k: meta[k] for k in camera_keys if k in meta}
         cameras = [{**shared, **{k: fr[k] for k in camera_keys if k in fr}} for fr in raw_frames]
-        factor = _downscale_factor(root, raw_frames[0], cameras[0], downscale, where)
+        factor = _downscale_factor(root, raw_frames[0], cameras[0], downscale)
         if factor > 1:
             shared, cameras = _downscaled(shared, factor), [_downscaled(c, factor) for c in cameras]
         lenses = [Lens.from_json(model, c, f"{where} frame {i}") for i, c in enumerate(cameras)]
@@ -429,7 +429,7 @@ class ScanDataset:
 
 
 def _downscale_factor(root: Path, first_frame: dict[str, Any], first_camera: dict[str, Any],
-                      downscale: int | None, where: str) -> int:
+                      downscale: int | None) -> int:
     """``downscale`` checked, or by default nerfstudio's: halved while the long side is at least 1600 px
     and the next ``images_N`` folder holds the first frame's image."""
     if downscale is not None:
