@@ -61,10 +61,12 @@ class NerfConfig:
     background: str = "random"  # colour behind the box while training: "random" per ray, or one "learned" colour
     # Refine the camera poses: a scan with depth is registered first (data.registration, as for fusion) and
     # trained on the registered poses; without depth the training poses get SO3xR3 corrections (``pose_lr``),
-    # trained with the field (which does not recover noisy poses yet: docs/fields.md).
+    # trained with the field. Each step's pose gradient is mostly noise, which Adam turns into steps of about
+    # ``pose_lr``: the poses random-walk by ~pose_lr x sqrt(steps) (radians, metres), so the rate is low
+    # (at nerfstudio's 6e-4, poses 2 mm off were 10 mm off after 300 CPU steps; docs/fields.md).
     pose_refinement: bool = False
     registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
-    pose_lr: float = 6e-4
+    pose_lr: float = 1e-4
     samples_per_feature_ray: int = 2
     max_image_width: int = 640  # RGB supervision at most this wide (the paper: 640x480)
     checkpoint_every: int = 500
