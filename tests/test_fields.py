@@ -447,7 +447,7 @@ def test_nerf_pose_refinement_without_depth_refines_the_training_poses(scan, fea
     refined = m["pose_refinement"]["refined_X_WC"]
     assert sorted(map(int, refined)) == split_frames(len(ScanDataset.load(masked)))[0]
     # the scan's poses are right: refinement leaves them near (20 Adam steps of noisy gradients at the old
-    # pose_lr 6e-4 moved them ~4 mm / 0.2 deg, a random walk of ~pose_lr x sqrt(steps) per coordinate)
+    # pose_lr 6e-4 moved them 5.7 mm, a random walk of ~pose_lr x sqrt(steps) per coordinate)
     moved = m["pose_refinement"]["correction"]
     assert moved["translation_mm_mean"] < 2.0 and moved["rotation_deg_mean"] < 0.1, moved
 
