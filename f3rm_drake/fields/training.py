@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from f3rm_drake.data.alignment import scene_points
 from f3rm_drake.data.registration import register_views, rigid_fit
 from f3rm_drake.data.scan import ScanDataset, backproject_depth
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
@@ -100,25 +101,21 @@ def check_scan_sees_box(dataset: ScanDataset, box: np.ndarray) -> None:
         raise ValueError(f"no view of scan {dataset.root} sees the field's box {box_text}: {hint}")
     if seeing < len(dataset) / 2:
         warnings.warn(f"only {seeing} of the {len(dataset)} views of scan {dataset.root} see the field's box")
-    if not dataset.has_depth:
-        if dataset.point_cloud is not None:
-            pts = dataset.point_cloud.load()[0]
-            share = ((pts >= box[0]) & (pts <= box[1])).all(1).mean()
-            if share < MIN_DEPTH_IN_BOX:
-                raise ValueError(f"only {100 * share:.1f} % of the points of the point cloud "
-                                 f"{dataset.point_cloud.path} lie in the field's box {box_text}: {hint}")
+    if not dataset.has_depth and dataset.point_cloud is None:
         return
-    inside, depths = 0, []
-    for i, frame in enumerate(dataset.frames):
-        pts, _ = backproject_depth(dataset.load_masked_depth(i), intr, frame.X_WC, stride=8)
-        inside += int(((pts >= box[0]) & (pts <= box[1])).all(1).sum())
-        depths.append(np.linalg.norm(pts - frame.X_WC[:3, 3], axis=1))
-    depths = np.concatenate(depths)
-    if depths.size and inside / depths.size < MIN_DEPTH_IN_BOX:
-        raise ValueError(f"only {100 * inside / depths.size:.1f} % of the depth points of scan {dataset.root} lie in "
-                         f"the field's box {box_text} (their median distance from the camera is "
-                         f"{np.median(depths):.3g} m): check depth_unit_scale_factor ({dataset.depth_scale} m per "
-                         f"unit); {hint}")
+    pts = scene_points(dataset, stride=8)  # the depth's points, else the point cloud's
+    share = ((pts >= box[0]) & (pts <= box[1])).all(1).mean() if len(pts) else 1.0
+    if share >= MIN_DEPTH_IN_BOX:
+        return
+    if not dataset.has_depth:
+        raise ValueError(f"only {100 * share:.1f} % of the points of the point cloud {dataset.point_cloud.path} lie "
+                         f"in the field's box {box_text}: {hint}")
+    distance = np.median(np.concatenate([  # for the hint on depth units
+        np.linalg.norm(backproject_depth(dataset.load_masked_depth(i), intr, f.X_WC, stride=8)[0] - f.X_WC[:3, 3],
+                       axis=1) for i, f in enumerate(dataset.frames)]))
+    raise ValueError(f"only {100 * share:.1f} % of the depth points of scan {dataset.root} lie in the field's box "
+                     f"{box_text} (their median distance from the camera is {distance:.3g} m): check "
+                     f"depth_unit_scale_factor ({dataset.depth_scale} m per unit); {hint}")
 
 
 def _resolve_teacher(dataset: ScanDataset, teacher: str | FeatureMaps) -> tuple[str, FeatureMaps | None]:
