@@ -40,6 +40,7 @@ from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, Leaf
 from pydrake.systems.primitives import Demultiplexer, Multiplexer
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
+from f3rm_drake.systems.config import StationConfig
 from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.world import World, add_panda, add_world
 
@@ -65,22 +66,6 @@ PAD_FRICTION = CoulombFriction(1.0, 0.9)
 BIN_CENTER = np.array([0.35, -0.6, 0.0])
 BIN_SIZE = np.array([0.24, 0.18, 0.08])
 BIN_WALL = 0.01
-
-
-@dataclasses.dataclass
-class StationConfig:
-    """Simulation and controller settings."""
-
-    time_step: float = 2e-3
-    contact_model: str = "hydroelastic_with_fallback"
-    discrete_contact_approximation: str = "lagged"
-    arm_kp: float = 200.0
-    arm_ki: float = 2.0
-    arm_kd: float = 2 * np.sqrt(200.0)
-    finger_kp: float = 1500.0
-    finger_kd: float = 30.0
-    #: Largest force each finger applies (N); the Franka hand's continuous force is 70 N for both.
-    finger_force_limit: float = 25.0
 
 
 def add_finger_pads(plant: MultibodyPlant, panda: ModelInstanceIndex) -> None:

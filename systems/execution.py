@@ -35,12 +35,11 @@ from f3rm_drake.systems.controllers import (
     FINGER_OPEN,
     ObjectAdder,
     Station,
-    StationConfig,
     body_key,
     build_station,
 )
+from f3rm_drake.systems.config import ExecutionConfig
 from f3rm_drake.systems.planning import (
-    PlanningConfig,
     ScenePlanner,
     gripper_offset,
     lifted,
@@ -62,34 +61,6 @@ DROP_RAISES = (0.0, 0.05, 0.10)
 DROP_OFFSETS = np.array([[0.0, 0.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]]) * 0.25 * BIN_SIZE[:2]
 #: Finger command when closing: a little past closed, so the hand squeezes.
 FINGER_SQUEEZE = -0.01
-
-
-@dataclasses.dataclass
-class ExecutionConfig:
-    """Trial settings (station, planning, timings in simulated seconds)."""
-
-    station: StationConfig = dataclasses.field(default_factory=StationConfig)
-    planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
-    #: Ranked poses tried for a feasible plan before giving up.
-    max_candidates: int = 10
-    close_time: float = 0.5
-    settle_time: float = 0.3
-    hold_time: float = 2.0
-    #: Rest time after a release before a place is judged.
-    release_time: float = 2.0
-    #: After a release the hand backs off this far along its approach.
-    retreat_distance: float = 0.10
-    #: Place: turns (deg) of the given cup grasps about the cup's axis tried after them.
-    cup_grasp_yaws: tuple[float, ...] = (90.0, -90.0)
-    #: The target must rise by this fraction of the lift height.
-    lift_fraction: float = 0.5
-    #: A contact on the mug body counts as the lip within this distance below the rim.
-    lip_depth: float = 0.03
-    #: Objects within this distance of the grasp point may touch the hand on approach.
-    grasp_contact_radius: float = 0.03
-    #: Objects within this distance of the executed pose are simulated free; the
-    #: others are welded where they lie (their resting contacts cost most of the time).
-    free_radius: float = 0.12
 
 
 @dataclasses.dataclass

@@ -23,7 +23,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
-from f3rm_drake.systems.execution import ExecutionConfig, TrialOutcome, execute_grasp
+from f3rm_drake.systems.config import ExecutionConfig
+from f3rm_drake.systems.execution import TrialOutcome, execute_grasp
 
 #: Stages timed by ``StageTimes`` (and reported by the trial benchmark).
 STAGES = ("scan", "teacher", "field", "inference", "planning", "execution")

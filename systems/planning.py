@@ -12,7 +12,6 @@ robot-environment padding, so ``CheckConfigCollisionFree`` and
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -27,6 +26,7 @@ from pydrake.solvers import Solve
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial
 
 from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
+from f3rm_drake.systems.config import PlanningConfig
 from f3rm_drake.systems.controllers import (
     ARM_DOFS,
     FINGER_OPEN,
@@ -38,44 +38,6 @@ from f3rm_drake.systems.controllers import (
     free_bodies,
     place_objects,
 )
-
-
-@dataclasses.dataclass
-class PlanningConfig:
-    """IK, path and timing settings."""
-
-    #: Smallest robot-scene signed distance along free-space paths (m).
-    clearance: float = 0.005
-    #: Clearance at the grasp / place configuration and on the approach, with
-    #: the hand's contact with the target object allowed.
-    contact_clearance: float = 0.002
-    pregrasp_distance: float = 0.10
-    #: Shorter pre-grasp distances tried when the full one is blocked.
-    pregrasp_fallbacks: tuple[float, ...] = (0.06,)
-    lift_height: float = 0.15
-    ik_position_tol: float = 0.003
-    ik_angle_tol_deg: float = 3.0
-    #: IK starts without the collision constraint (the seed, then random ones) ...
-    ik_attempts: int = 8
-    #: ... and with it (the seed, then the colliding solutions).
-    ik_collision_attempts: int = 2
-    #: Largest joint change (rad) on the short Cartesian moves (approach, lift, place).
-    ik_max_step: float = 1.0
-    rrt_iterations: int = 1500
-    rrt_step: float = 0.3
-    edge_step: float = 0.03
-    shortcut_attempts: int = 40
-    #: Fractions of the Panda's joint velocity / acceleration limits.
-    speed: float = 0.5
-    approach_speed: float = 0.15
-    #: ... while the hand carries what it lifted (to the bin, to the rack): at ``speed`` a spoon held
-    #: by its bowl left the hand on the way to the bin, at 0.25 it arrived (docs/evaluation.md).
-    carry_speed: float = 0.25
-    #: A motion that starts in (or too near) contact, where the last one left the hand (an object that
-    #: slipped against the fingers, one left on the bin's rim), first lifts the gripper straight up by the
-    #: first of these heights (m) whose configuration is free; () plans only from a free start.
-    retreat_heights: tuple[float, ...] = (0.02, 0.05, 0.10)
-    seed: int = 0
 
 
 def gripper_offset(X_WG: RigidTransform, distance: float, axis: int = 2) -> RigidTransform:

@@ -16,9 +16,10 @@ from pydrake.multibody.tree import SpatialInertia
 
 from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 from f3rm_drake.scenes.shapes import gripper_pose
+from f3rm_drake.systems.config import ExecutionConfig, PlanningConfig
 from f3rm_drake.systems.controllers import Q_HOME
-from f3rm_drake.systems.execution import ExecutionConfig, TrialScene, execute_grasp
-from f3rm_drake.systems.planning import PlanningConfig, ScenePlanner, gripper_offset, lifted
+from f3rm_drake.systems.execution import TrialScene, execute_grasp
+from f3rm_drake.systems.planning import ScenePlanner, gripper_offset, lifted
 
 #: Short holds keep the tests fast; the judging logic is the same.
 FAST = ExecutionConfig(hold_time=0.5, settle_time=0.1)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from f3rm_drake.systems.execution import ExecutionConfig, TrialScene, execute_grasp
+from f3rm_drake.systems.config import ExecutionConfig
+from f3rm_drake.systems.execution import TrialScene, execute_grasp
 
 #: Short holds keep the test fast; the release protocol and the judgement are the same.
 FAST = ExecutionConfig(hold_time=0.5, settle_time=0.2, release_time=1.0)
