@@ -144,7 +144,7 @@ def free_models() -> None:
 
     from f3rm_drake.teachers.clip import load_open_clip
     from f3rm_drake.teachers.dino import load_timm_vit
-    from f3rm_drake.teachers.teacher import build_network
+    from f3rm_drake.teachers.factory import build_network
 
     for cached in (build_network, load_open_clip, load_timm_vit):
         cached.cache_clear()

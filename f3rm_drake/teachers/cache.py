@@ -33,7 +33,9 @@ from tqdm import tqdm
 from f3rm_drake.data.scan import FEATURES_DIR, ScanDataset
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 from f3rm_drake.teachers.base import FeatureMaps
-from f3rm_drake.teachers.registry import TeacherSpec, get_spec, get_teacher
+from f3rm_drake.teachers.factory import get_teacher
+from f3rm_drake.teachers.oracle import label_descriptions
+from f3rm_drake.teachers.registry import TeacherSpec, get_spec
 from f3rm_drake.teachers.teacher import cache_key
 from f3rm_drake.teachers.weights import resolve_weights
 
@@ -58,7 +60,6 @@ def content_digest(scan: ScanDataset, spec: TeacherSpec) -> str:
     intr = scan.intrinsics
     h = hashlib.sha256(f"{intr.width}x{intr.height}:{len(scan)}".encode())
     if spec.kind == "oracle":
-        from f3rm_drake.teachers.oracle import label_descriptions
         h.update(repr(sorted(label_descriptions(scan.ground_truth, str(scan.root)).items())).encode())
         paths = [f.label_path for f in scan.frames]
         if any(p is None for p in paths):

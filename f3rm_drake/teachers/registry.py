@@ -3,8 +3,8 @@
 Kinds: "image" (a 2D foundation model run on the scan's RGB images),
 "oracle" (privileged simulation ground truth, not a real perception model),
 "field" (the paper's baselines, whose features are read from the feature field
-itself; see ``f3rm_drake.fields``). Pure data: importing this module builds no
-model and imports neither open_clip nor timm.
+itself; see ``f3rm_drake.fields``). Pure data: the models are built by
+``f3rm_drake.teachers.factory``.
 """
 
 from __future__ import annotations
@@ -84,49 +84,3 @@ def get_spec(name: str) -> TeacherSpec:
         return TEACHERS[name]
     except KeyError:
         raise ValueError(f"unknown teacher {name!r}; valid teachers: {', '.join(TEACHERS)}") from None
-
-
-def get_teacher(name: str, device: str = "cpu", dtype=None, checkpoint=None, random_init: bool = False):
-    """A ready ``Teacher`` (``f3rm_drake.teachers.teacher``) for registry entry ``name``.
-
-    Weights are resolved first (``MissingWeightsError`` before any work when
-    there are none; random weights only with ``random_init``); the model is
-    built once per process and reused. ``dtype``: autocast dtype, default fp16
-    on CUDA, bf16 on CPUs with native bf16, else fp32.
-    """
-    from f3rm_drake.teachers.teacher import ImageTeacher, build_network, resolve_compute_dtype
-    from f3rm_drake.teachers.weights import resolve_weights
-
-    spec = get_spec(name)
-    if spec.kind == "field":
-        raise ValueError(f"teacher {name!r} is a field baseline: its features are computed by the field "
-                         "(`f3rm-drake train`), not by a 2D model")
-    weights = resolve_weights(spec, checkpoint=checkpoint, random_init=random_init)
-    if spec.family == "oracle":
-        from f3rm_drake.teachers.oracle import SimOracleTeacher
-        return SimOracleTeacher(spec, weights, device)
-    dtype = resolve_compute_dtype(device, dtype)
-    return ImageTeacher(spec, weights, build_network(spec, weights, str(device), dtype), device, dtype)
-
-
-def get_text_encoder(name: str, device: str = "cpu", checkpoint=None, random_init: bool = False):
-    """texts -> (n, D) L2-normalised embeddings in teacher ``name``'s feature space.
-
-    CLIP teachers use their CLIP text tower (same weights as the image side);
-    ``sim-oracle`` uses its MiniLM sentence model. ValueError for teachers
-    without a text side (DINO, field baselines). The returned callable has
-    ``feature_dim``.
-    """
-    from f3rm_drake.teachers.weights import resolve_weights
-
-    spec = get_spec(name)
-    if not spec.has_text:
-        with_text = [n for n, s in TEACHERS.items() if s.has_text]
-        raise ValueError(f"teacher {name!r} has no text encoder (language queries need one of "
-                         f"{', '.join(with_text)})")
-    weights = resolve_weights(spec, checkpoint=checkpoint, random_init=random_init)
-    if spec.family == "oracle":
-        from f3rm_drake.teachers.oracle import MiniLMTextEncoder
-        return MiniLMTextEncoder(device)
-    from f3rm_drake.teachers.clip import CLIPTextEncoder
-    return CLIPTextEncoder(spec.arch, weights, device)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import abc
 import contextlib
-import copy
-import functools
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -56,24 +54,6 @@ def cache_key(spec: TeacherSpec, weights: Weights) -> dict:
     (known before the model is built)."""
     return {"teacher": spec.name, "arch": spec.arch, "weights": weights.identity,
             "preprocessing": spec.preprocessing.to_dict(), "code_version": FEATURE_CODE_VERSION}
-
-
-@functools.lru_cache(maxsize=4)
-def build_network(spec: TeacherSpec, weights: Weights, device: str, dtype: torch.dtype) -> torch.nn.Module:
-    """The dense network of an image teacher, built once per process, with its
-    weights cast to ``dtype`` (autocast alone would re-cast every weight on
-    every forward, since inference weights do not require grad)."""
-    if spec.family in ("maskclip-vit", "maskclip-resnet"):
-        from f3rm_drake.teachers.clip import build_maskclip
-        network = build_maskclip(spec, weights, device)
-    elif spec.family == "dino":
-        from f3rm_drake.teachers.dino import build_dino
-        network = build_dino(spec, weights, device)
-    else:
-        raise ValueError(f"teacher {spec.name!r} ({spec.kind}) has no image network")
-    if dtype != torch.float32:
-        network = copy.deepcopy(network).to(dtype)
-    return network
 
 
 class Teacher(abc.ABC):
