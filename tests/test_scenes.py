@@ -274,11 +274,11 @@ def test_bad_arguments_fail_clearly_and_leave_nothing(tmp_path):
 
 
 def test_layout_leaves_out_distractors_that_do_not_fit_but_never_a_target():
-    from f3rm_drake.scenes import objects as obj_lib
+    from f3rm_drake.scenes.distractors import make_box
     from f3rm_drake.scenes.generate import layout
 
     rng = np.random.default_rng(0)
-    boxes = [obj_lib.make_box(rng) for _ in range(60)]  # far more than the placement region holds
+    boxes = [make_box(rng) for _ in range(60)]  # far more than the placement region holds
     poses = layout(boxes, np.random.default_rng(1), ["target"] + ["distractor"] * 59, tries=50)
     assert poses[0] is not None
     assert 1 <= sum(X is not None for X in poses[1:]) < 59

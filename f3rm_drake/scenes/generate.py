@@ -18,9 +18,14 @@ from scipy.spatial import ConvexHull
 
 from f3rm_drake import frames
 from f3rm_drake.io import atomic_directory, atomic_write_bytes, atomic_write_json
-from f3rm_drake.scenes import objects as obj_lib
+from f3rm_drake.scenes.caterpillars import make_caterpillar
+from f3rm_drake.scenes.cups_and_racks import make_cup, make_rack, place_on_peg_poses
+from f3rm_drake.scenes.distractors import (DRAKE_ITEMS, drake_item, make_ball, make_bowl, make_box, make_can,
+                                           make_marker, make_spoon, make_tape)
 from f3rm_drake.scenes.labels import FIRST_OBJECT_LABEL, FIXED_LABELS
+from f3rm_drake.scenes.mugs import make_mug
 from f3rm_drake.scenes.objects import SceneObject
+from f3rm_drake.scenes.screwdrivers import make_holder, make_screwdriver, stand_in
 from f3rm_drake.scenes.sdf import BODY_LINK, directives_yaml, rounded_pose, write_object
 from f3rm_drake.scenes.shapes import rot_z, transform
 
@@ -40,18 +45,18 @@ DEFAULT_OUT = Path(__file__).resolve().parents[2] / "models" / "generated"
 
 #: Distractor makers (every family draws from these).
 DISTRACTORS: dict[str, Callable[[np.random.Generator], SceneObject]] = {
-    "box": obj_lib.make_box,
-    "can": obj_lib.make_can,
-    "ball": obj_lib.make_ball,
-    "bowl": obj_lib.make_bowl,
-    **{key: obj_lib.drake_item(key) for key in obj_lib.DRAKE_ITEMS},
+    "box": make_box,
+    "can": make_can,
+    "ball": make_ball,
+    "bowl": make_bowl,
+    **{key: drake_item(key) for key in DRAKE_ITEMS},
 }
 #: Out-of-distribution objects of the language protocol (paper Sec. 4.3).
 OOD_OBJECTS: dict[str, Callable[[np.random.Generator], SceneObject]] = {
-    "bowl": obj_lib.make_bowl,
-    "tape": obj_lib.make_tape,
-    "marker": obj_lib.make_marker,
-    "spoon": obj_lib.make_spoon,
+    "bowl": make_bowl,
+    "tape": make_tape,
+    "marker": make_marker,
+    "spoon": make_spoon,
 }
 
 
@@ -63,34 +68,34 @@ def _pick(rng: np.random.Generator, makers: dict) -> Callable:
 def _screwdriver_objects(rng: np.random.Generator, demo: int | None) -> list[SceneObject]:
     """A screwdriver lying down, or standing in a welded holder (demo 0 stands, demo 1 lies)."""
     standing = demo % 2 == 0 if demo is not None else bool(rng.random() < 0.5)
-    screwdriver = obj_lib.make_screwdriver(rng, demo, standing=standing)
+    screwdriver = make_screwdriver(rng, demo, standing=standing)
     if not standing:
         return [screwdriver]
-    holder = obj_lib.make_holder(rng, screwdriver.dims["shaft_length"])
-    obj_lib.stand_in(holder, screwdriver)
+    holder = make_holder(rng, screwdriver.dims["shaft_length"])
+    stand_in(holder, screwdriver)
     return [holder, screwdriver]
 
 
 def _task_objects(family: str, rng: np.random.Generator, demo: int | None) -> list[SceneObject]:
     """The objects a family's task is about (role 'target'); welded ones first."""
     if family in ("mug_lip", "mug_handle"):
-        return [obj_lib.make_mug(rng, demo)]
+        return [make_mug(rng, demo)]
     if family == "caterpillar_ear":
-        return [obj_lib.make_caterpillar(rng, demo)]
+        return [make_caterpillar(rng, demo)]
     if family == "screwdriver_handle":
         return _screwdriver_objects(rng, demo)
     if family == "cup_on_rack":
-        cup = obj_lib.make_cup(rng, demo)
-        rack = obj_lib.make_rack(rng, demo, min_peg_height=cup.dims["height"] + 0.01)
+        cup = make_cup(rng, demo)
+        rack = make_rack(rng, demo, min_peg_height=cup.dims["height"] + 0.01)
         return [rack, cup]
     # language: mugs of different colours / materials, one other task object, OOD objects.
     mugs: list[SceneObject] = []
     while len(mugs) < 2:
-        mug = obj_lib.make_mug(rng)
+        mug = make_mug(rng)
         if all(m.description != mug.description for m in mugs):
             mugs.append(mug)
-    other = [obj_lib.make_caterpillar, obj_lib.make_cup,
-             lambda r: obj_lib.make_screwdriver(r)][int(rng.integers(3))](rng)
+    other = [make_caterpillar, make_cup,
+             lambda r: make_screwdriver(r)][int(rng.integers(3))](rng)
     return mugs + [other] + [_pick(rng, OOD_OBJECTS)(rng) for _ in range(2)]
 
 
@@ -227,7 +232,7 @@ def _add_place_poses(objs: list[SceneObject], entries: list[dict]) -> None:
         tips = sorted(k for k in entry["frames"] if k.startswith("peg_") and k.endswith("_tip"))
         if tips:
             entry["task_poses"]["cup_on_rack"] = [
-                X for k in tips for X in obj_lib.place_on_peg_poses(
+                X for k in tips for X in place_on_peg_poses(
                     np.asarray(entry["frames"][k]), np.asarray(cup_entry["X_WO"]), X_WG_grasp, cup.dims["bottom"])]
             entry["holds"] = cup.name
 

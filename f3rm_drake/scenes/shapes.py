@@ -214,6 +214,21 @@ def tube(points: np.ndarray, section: str, radius: float, width: float | None = 
     return sweep(points, outline), prims
 
 
+def hex_prism(circumradius: float, z0: float, z1: float) -> tuple[trimesh.Trimesh, list[Primitive]]:
+    """A hexagonal prism along z (visual) and three boxes whose union has it as its hull (collision).
+
+    Its flats face +-x (and +-60 deg), so lying on +x it rests on a flat.
+    """
+    a = np.deg2rad(30 + 60 * np.arange(6))
+    ring = np.stack([circumradius * np.cos(a), circumradius * np.sin(a)], 1)
+    pts = np.vstack([np.c_[ring, np.full(6, z0)], np.c_[ring, np.full(6, z1)]])
+    mesh = trimesh.convex.convex_hull(pts)
+    size = (2 * circumradius * np.cos(np.pi / 6), circumradius, z1 - z0)
+    mid = (0, 0, 0.5 * (z0 + z1))
+    prims = [box(size, mid, rot_z(k * np.pi / 3)) for k in range(3)]
+    return mesh, prims
+
+
 def primitives_mesh(prims: Sequence[Primitive]) -> trimesh.Trimesh:
     """All pieces concatenated into one mesh (for hulls, bounds and mass)."""
     return trimesh.util.concatenate([p.mesh() for p in prims])
