@@ -1,7 +1,8 @@
 """Settles a scene's free objects on the table with a short Drake simulation.
 
-Used by ``f3rm_drake.scenes.generate_scene`` so the written poses are at
-rest; also gives the checks the tests use (object speeds, penetration).
+``generate_settled_scene`` is ``f3rm_drake.scenes.generate_scene`` with this
+settling step, so the written poses are at rest; ``SceneSim`` also gives the
+checks the tests use (object speeds, penetration).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from f3rm_drake.scenes import generate_scene
 from f3rm_drake.systems.drake_models import make_parser
 from f3rm_drake.systems.world import add_scene, add_table
 
@@ -95,3 +97,9 @@ def settle_scene(scene_dir, duration: float = SETTLE_DURATION, max_duration: flo
     while sim.context.get_time() < max_duration and not sim.at_rest():
         sim.advance(0.2)
     return sim.poses()
+
+
+def generate_settled_scene(task_family: str, seed: int, num_distractors: int = 3, out_dir=None,
+                           role: str = "test", overwrite: bool = True) -> Path:
+    """``f3rm_drake.scenes.generate_scene`` with the objects settled by ``settle_scene``."""
+    return generate_scene(task_family, seed, num_distractors, out_dir, role, overwrite, settle=settle_scene)

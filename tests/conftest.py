@@ -28,9 +28,9 @@ def _seed_everything():
 def tiny_scan(tmp_path_factory) -> Path:
     """Kinematic scan, 12 views at 160x90, of ``generate_scene("mug_handle", seed=0)``
     (CONTRACTS section 3); the scene is in ``tiny_scan / "scene"``."""
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.systems.scan import run_scan
 
     root = tmp_path_factory.mktemp("tiny_scan")
-    scene = generate_scene("mug_handle", seed=0, out_dir=root / "scene_src")
+    scene = generate_settled_scene("mug_handle", seed=0, out_dir=root / "scene_src")
     return run_scan(scene, root / "scan", views=12, width=160, height=90, mode="kinematic", progress=False)

@@ -228,9 +228,10 @@ def test_an_object_in_the_hand_keeps_the_clearance_too():
 
 @pytest.fixture(scope="module")
 def generated_mug(tmp_path_factory):
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
-    return TrialScene.from_directory(generate_scene("mug_lip", seed=0, out_dir=tmp_path_factory.mktemp("s") / "mug"))
+    return TrialScene.from_directory(generate_settled_scene("mug_lip", seed=0,
+                                                            out_dir=tmp_path_factory.mktemp("s") / "mug"))
 
 
 def test_ground_truth_poses_on_a_generated_scene(generated_mug):
@@ -248,9 +249,9 @@ def test_a_spoon_on_the_table_can_be_picked_by_its_handle(tmp_path):
     with the fingertips above the hand floor (a flat 4 mm handle could not be picked at all)."""
     from f3rm_drake.grasping import InferenceConfig
     from f3rm_drake.grasping.gripper import hand_lowest_point
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
-    scene = TrialScene.from_directory(generate_scene("language", seed=509, out_dir=tmp_path / "s509"))
+    scene = TrialScene.from_directory(generate_settled_scene("language", seed=509, out_dir=tmp_path / "s509"))
     spoon = next(o for o in scene.ground_truth["objects"] if o["category"] == "spoon")
     crest = np.asarray(spoon["frames"]["handle_crest"])
     X = gripper_pose(np.array([0.0, 0.0, -1.0]), crest[:3, 1], crest[:3, 3])

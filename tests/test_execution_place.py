@@ -17,9 +17,9 @@ SEED = 101
 
 @pytest.fixture(scope="module")
 def rack_scene(tmp_path_factory):
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
-    return TrialScene.from_directory(generate_scene(
+    return TrialScene.from_directory(generate_settled_scene(
         "cup_on_rack", seed=SEED, out_dir=tmp_path_factory.mktemp("s") / "rack"))
 
 

@@ -14,9 +14,9 @@ import textwrap
 
 def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     script = textwrap.dedent(f"""
-        from f3rm_drake.scenes import generate_scene
+        from f3rm_drake.systems.scene_settle import generate_settled_scene
         from f3rm_drake.systems.scan import run_scan
-        scene = generate_scene("mug_lip", seed=0, num_distractors=0, out_dir={str(tmp_path / "scene")!r})
+        scene = generate_settled_scene("mug_lip", seed=0, num_distractors=0, out_dir={str(tmp_path / "scene")!r})
         run_scan(scene, {str(tmp_path / "scan")!r}, views=2, width=64, height=36, progress=False)
         import torch
         import f3rm_drake.grasping, f3rm_drake.fields

@@ -220,9 +220,9 @@ def test_same_scene_same_images_and_pose_noise_keeps_true_poses(tiny_scan, tmp_p
 
 
 def test_different_scene_seed_gives_different_images(tiny_scan, tmp_path):
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
-    scene = generate_scene("mug_handle", seed=1, num_distractors=1, out_dir=tmp_path / "scene1")
+    scene = generate_settled_scene("mug_handle", seed=1, num_distractors=1, out_dir=tmp_path / "scene1")
     out = run_scan(scene, tmp_path / "scan1", views=12, width=160, height=90, progress=False)
     a, b = ScanDataset.load(tiny_scan), ScanDataset.load(out)
     differing = sum(not np.array_equal(a.load_image(i), b.load_image(i)) for i in range(len(a)))

@@ -11,9 +11,9 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 
 from f3rm_drake import frames
-from f3rm_drake.scenes import FIRST_OBJECT_LABEL, SCENE_FAMILIES, generate_scene, scene_digest
+from f3rm_drake.scenes import FIRST_OBJECT_LABEL, SCENE_FAMILIES, scene_digest
 from f3rm_drake.systems.drake_models import make_parser
-from f3rm_drake.systems.scene_settle import SceneSim
+from f3rm_drake.systems.scene_settle import SceneSim, generate_settled_scene
 from f3rm_drake.systems.world import add_scene, add_world, load_scene_ground_truth
 
 FAMILIES_UNDER_TEST = SCENE_FAMILIES
@@ -22,8 +22,8 @@ FAMILIES_UNDER_TEST = SCENE_FAMILIES
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("scenes")
-    return {family: generate_scene(family, seed=1, num_distractors=2 if family == "mug_handle" else 1,
-                                   out_dir=root / family)
+    return {family: generate_settled_scene(family, seed=1, num_distractors=2 if family == "mug_handle" else 1,
+                                           out_dir=root / family)
             for family in FAMILIES_UNDER_TEST}
 
 
@@ -39,9 +39,9 @@ def sims(scenes):
 
 
 def test_same_arguments_same_files_and_different_seeds_differ(tmp_path, scenes):
-    again = generate_scene("mug_handle", seed=1, num_distractors=2, out_dir=tmp_path / "again")
+    again = generate_settled_scene("mug_handle", seed=1, num_distractors=2, out_dir=tmp_path / "again")
     assert scene_digest(again) == scene_digest(scenes["mug_handle"])
-    other = generate_scene("mug_handle", seed=2, num_distractors=2, out_dir=tmp_path / "other")
+    other = generate_settled_scene("mug_handle", seed=2, num_distractors=2, out_dir=tmp_path / "other")
     assert scene_digest(other) != scene_digest(again)
     poses = [np.array(o["X_WO"]) for o in load_scene_ground_truth(other)["objects"]]
     poses0 = [np.array(o["X_WO"]) for o in load_scene_ground_truth(again)["objects"]]
@@ -196,9 +196,9 @@ def test_screwdriver_poses_hold_the_handle_not_the_shaft(scenes, sims, tmp_path)
         assert _part_distance(sim, truth, sd["name"], "shaft", X[:3, 3]) > 0.01
         assert abs(X[:3, 1] @ axis) < 1e-6 and X[2, 2] < -0.99  # fingers close across the handle, from above
     # The other pose (lying vs standing in a holder) also appears across seeds.
-    poses = {load_scene_ground_truth(generate_scene("screwdriver_handle", seed=s, num_distractors=0,
-                                                    out_dir=tmp_path / str(s)))["objects"][-1]["attributes"]["pose"]
-             for s in range(4)} | {sd["attributes"]["pose"]}
+    truths = [load_scene_ground_truth(generate_settled_scene("screwdriver_handle", seed=s, num_distractors=0,
+                                                             out_dir=tmp_path / str(s))) for s in range(4)]
+    poses = {t["objects"][-1]["attributes"]["pose"] for t in truths} | {sd["attributes"]["pose"]}
     assert poses == {"lying", "standing"}
 
 
@@ -261,13 +261,13 @@ def test_demo_role_uses_the_two_demo_instances_and_test_role_varies():
 
 def test_bad_arguments_fail_clearly_and_leave_nothing(tmp_path):
     with pytest.raises(ValueError, match="valid families: " + ", ".join(SCENE_FAMILIES)):
-        generate_scene("mug_lips", seed=0, out_dir=tmp_path / "a")
+        generate_settled_scene("mug_lips", seed=0, out_dir=tmp_path / "a")
     with pytest.raises(ValueError, match="num_distractors must be a non-negative"):
-        generate_scene("mug_lip", seed=0, num_distractors=-1, out_dir=tmp_path / "b")
+        generate_settled_scene("mug_lip", seed=0, num_distractors=-1, out_dir=tmp_path / "b")
     with pytest.raises(ValueError, match="valid roles"):
-        generate_scene("mug_lip", seed=0, role="train", out_dir=tmp_path / "c")
+        generate_settled_scene("mug_lip", seed=0, role="train", out_dir=tmp_path / "c")
     with pytest.raises(ValueError, match="seed must be"):
-        generate_scene("mug_lip", seed=-3, out_dir=tmp_path / "d")
+        generate_settled_scene("mug_lip", seed=-3, out_dir=tmp_path / "d")
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(FileNotFoundError, match="scene.dmd.yaml"):
         _plant_with_scene(tmp_path)

@@ -30,10 +30,10 @@ from f3rm_drake.fields.training import build_fusion_field, evaluate_field, field
 
 
 def _scan(args, tmp: Path) -> Path:
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.systems.scan import run_scan
 
-    scene = generate_scene(args.task, args.seed, out_dir=tmp / "scene")
+    scene = generate_settled_scene(args.task, args.seed, out_dir=tmp / "scene")
     return run_scan(scene, tmp / "scan", views=args.views, width=args.width, height=args.height,
                     pose_noise=tuple(args.pose_noise), seed=args.noise_seed, progress=True)
 

@@ -48,12 +48,12 @@ def main(argv: list[str]) -> int:
     if args.one:
         _run_one(*args.one, views=args.views)
         return 0
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="f3rm_bench_scan_") as tmp:
         t0 = time.perf_counter()
-        scene = generate_scene(args.task, args.seed, out_dir=Path(tmp) / "scene")
+        scene = generate_settled_scene(args.task, args.seed, out_dir=Path(tmp) / "scene")
         print(f"scene {args.task} seed {args.seed} generated in {time.perf_counter() - t0:.1f} s", flush=True)
         for mode in args.modes:
             for size in args.sizes:

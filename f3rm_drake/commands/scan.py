@@ -39,10 +39,10 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} already exists; choose another --out or pass --overwrite")
 
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.systems.scan import run_scan
 
-    scene_dir = generate_scene(args.task, args.seed, num_distractors=args.distractors, role=args.role)
+    scene_dir = generate_settled_scene(args.task, args.seed, num_distractors=args.distractors, role=args.role)
     out = run_scan(scene_dir, args.out, views=args.views, width=args.width, height=args.height,
                    mode=args.mode, pose_noise=tuple(args.pose_noise), seed=args.noise_seed,
                    html=args.html, overwrite=args.overwrite)

@@ -1,8 +1,10 @@
-"""Procedural tabletop scenes for F3RM's tasks (object meshes and layout: numpy + trimesh).
+"""Procedural tabletop scenes for F3RM's tasks (object meshes and layout: numpy + trimesh, no Drake).
 
-- ``generate_scene(task_family, seed, num_distractors=3, out_dir=None, role="test")``
+- ``generate_scene(task_family, seed, num_distractors=3, out_dir=None, role="test", settle=...)``
   writes a scene directory (SDF models, ``scene.dmd.yaml`` directives,
-  ``scene.json`` ground truth); see ``docs/scenes.md``.
+  ``scene.json`` ground truth) with the objects at the poses ``settle`` returns;
+  ``f3rm_drake.systems.scene_settle.generate_settled_scene`` settles them with
+  Drake. See ``docs/scenes.md``.
 - ``TASK_FAMILIES`` the paper's five tasks; ``SCENE_FAMILIES`` adds ``"language"``.
 """
 

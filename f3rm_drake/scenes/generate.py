@@ -1,10 +1,11 @@
 """Scene generation: a scene directory fully determined by (family, seed, distractors, role).
 
 ``generate_scene`` samples the task objects and distractors, lays them out
-without overlap in random stable poses inside the reachable workspace,
-settles them with a short Drake simulation
-(``f3rm_drake.systems.scene_settle``, the only Drake-dependent step, imported
-lazily) and writes the scene directory (see ``docs/scenes.md``).
+without overlap in random stable poses inside the reachable workspace, lets
+the ``settle`` step it is given bring them to rest, and writes the scene
+directory (see ``docs/scenes.md``). The Drake settling step and the entry
+point that uses it are ``f3rm_drake.systems.scene_settle.settle_scene`` and
+``generate_settled_scene``.
 """
 
 from __future__ import annotations
@@ -252,16 +253,17 @@ def _round_floats(obj):
 
 
 def generate_scene(task_family: str, seed: int, num_distractors: int = 3, out_dir=None,
-                   role: str = "test", overwrite: bool = True) -> Path:
+                   role: str = "test", overwrite: bool = True, *,
+                   settle: Callable[[Path], dict[str, np.ndarray]]) -> Path:
     """Writes the scene directory of (family, seed, distractors, role) and returns its path.
 
     ``out_dir`` is the scene directory itself (default
-    ``models/generated/<family>_<role>_s<seed>_d<n>``). The directory appears
-    only when complete; on any error nothing is left behind.
+    ``models/generated/<family>_<role>_s<seed>_d<n>``). ``settle(scene_dir)``
+    gets the directory written with the objects at their drop poses and returns
+    X_WO of every object at rest; the free objects are written at those poses.
+    The directory appears only when complete; on any error nothing is left behind.
     """
     check_arguments(task_family, seed, num_distractors, role)
-    from f3rm_drake.systems.scene_settle import settle_scene  # the one Drake-dependent step
-
     name = scene_name(task_family, seed, num_distractors, role)
     out = Path(out_dir) if out_dir is not None else DEFAULT_OUT / name
     objs, roles = build_objects(task_family, seed, num_distractors, role)
@@ -283,7 +285,7 @@ def generate_scene(task_family: str, seed: int, num_distractors: int = 3, out_di
             atomic_write_json(tmp / SCENE_FILE, _round_floats(truth))
 
         write(poses)  # the drop poses, then the settled ones
-        settled = settle_scene(tmp)
+        settled = settle(tmp)
         write([X if obj.welded else rounded_pose(settled[obj.name]) for obj, X in zip(objs, poses)])
     return out
 
