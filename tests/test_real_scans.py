@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 import pytest
 
+from f3rm_drake.data.camera import CameraIntrinsics
 from f3rm_drake.data.lens import Lens, resampling_maps
 from f3rm_drake.data.realistic import as_real_scan
-from f3rm_drake.data.scan import CameraIntrinsics, ScanDataset
+from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.teachers.cache import content_digest
 from f3rm_drake.teachers.registry import get_spec
 

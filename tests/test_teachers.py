@@ -10,7 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from f3rm_drake.data.scan import CameraIntrinsics, ScanWriter
+from f3rm_drake.data.camera import CameraIntrinsics
+from f3rm_drake.data.scan import ScanWriter
 from f3rm_drake.teachers import (TEACHERS, CorruptCacheError, MissingWeightsError, extract_features,
                                  get_teacher, get_text_encoder, load_features)
 from f3rm_drake.teachers.cache import cache_dir

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
-if TYPE_CHECKING:  # scan.py imports this module
-    from f3rm_drake.data.scan import CameraIntrinsics
+from f3rm_drake.data.camera import CameraIntrinsics
 
 PERSPECTIVE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 FISHEYE_MODEL = "OPENCV_FISHEYE"

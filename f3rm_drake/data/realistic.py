@@ -19,8 +19,9 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
+from f3rm_drake.data.camera import CameraIntrinsics
 from f3rm_drake.data.lens import Lens, opencv_matrix
-from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, CameraIntrinsics, ScanDataset, backproject_depth
+from f3rm_drake.data.scan import FEATURES_DIR, TRANSFORMS, ScanDataset, backproject_depth
 from f3rm_drake.frames import opencv_to_opengl, similarity_scale
 from f3rm_drake.io import atomic_directory, atomic_write_json
 

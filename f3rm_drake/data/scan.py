@@ -37,14 +37,15 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import os
-import threading
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from f3rm_drake.data.camera import CameraIntrinsics
+from f3rm_drake.data.decoded import DecodedFiles, read_only
 from f3rm_drake.data.lens import (DEFAULT_MODEL, DISTORTION_KEYS, INTRINSIC_KEYS, Lens, resample,
                                   resampling_maps)
 from f3rm_drake.frames import is_rigid_transform, opencv_to_opengl, opengl_to_opencv, similarity_scale
@@ -61,44 +62,6 @@ DEFAULT_CACHE_MB = 2048
 #: nerfstudio's folders of downscaled files, by the transforms.json key of the full-size one
 DOWNSCALED_FOLDERS = {"file_path": "images_", "depth_file_path": "depths_", "mask_path": "masks_"}
 MAX_AUTO_RESOLUTION = 1600  # nerfstudio's automatic downscale keeps the long side under this
-
-
-@dataclasses.dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics in pixels (pixel centres at integer + 0.5)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
-        if not (self.fx > 0 and self.fy > 0):
-            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
-
-    @classmethod
-    def from_fov(cls, width: int, height: int, fov_y: float) -> "CameraIntrinsics":
-        """Intrinsics with a vertical field of view ``fov_y`` (radians), centred."""
-        f = 0.5 * height / np.tan(0.5 * fov_y)
-        return cls(width, height, f, f, width / 2.0, height / 2.0)
-
-    def pixel_index(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Integer (rows, cols) of the pixels holding image points (u, v), clipped to the image."""
-        rows = np.clip(np.floor(np.asarray(v)).astype(int), 0, self.height - 1)
-        return rows, np.clip(np.floor(np.asarray(u)).astype(int), 0, self.width - 1)
-
-    def scaled(self, width: int, height: int) -> "CameraIntrinsics":
-        """The same camera resampled to ``width`` x ``height`` pixels."""
-        sx, sy = width / self.width, height / self.height
-        return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
 
 
 def backproject_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, X_WC: np.ndarray,
@@ -118,56 +81,19 @@ def backproject_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, X_WC: n
     return p_C @ X_WC[:3, :3].T + X_WC[:3, 3], np.stack([u, v], axis=1)
 
 
-def read_only(arr: np.ndarray) -> np.ndarray:
-    """``arr``, no longer writeable (arrays a ``ScanDataset`` hands out may be shared)."""
-    arr.flags.writeable = False
-    return arr
-
-
-class DecodedFiles:
-    """Decoded frame files (images, depth, masks, labels) kept in memory up to ``budget_bytes``.
-
-    Training reads each file several times (checks, fusion, ray sampling, evaluation); decoding a
-    1920x1080 PNG takes about 30 ms. Files are kept in the order they are first read until the
-    budget is full, then read again every time (never evicted: repeated passes over a scan larger
-    than the budget still find its first frames). Arrays handed out are read-only, cached or not.
-    """
-
-    def __init__(self, budget_bytes: int) -> None:
-        self.budget_bytes = int(budget_bytes)
-        self.used_bytes = 0
-        self._arrays: dict[tuple[str, int], np.ndarray] = {}
-        self._lock = threading.Lock()  # ``validate_images`` reads frames in threads
-
-    @classmethod
-    def from_environment(cls) -> "DecodedFiles":
-        """A cache of ``$F3RM_DRAKE_SCAN_CACHE_MB`` MB (default ``DEFAULT_CACHE_MB``)."""
-        value = os.environ.get(CACHE_MB_ENV, "").strip() or str(DEFAULT_CACHE_MB)
-        try:
-            mb = float(value)
-        except ValueError:
-            mb = -1.0
-        if not mb >= 0:
-            raise ValueError(f"${CACHE_MB_ENV} must be a number of MB >= 0 (0 keeps no decoded files), "
-                             f"not {value!r}")
-        return cls(int(mb * 2**20))
-
-    def clear(self) -> None:
-        """Lets go of every kept file (a stage that reads no more of them frees their memory for the next)."""
-        with self._lock:
-            self._arrays.clear()
-            self.used_bytes = 0
-
-    def get(self, kind: str, i: int, read: Callable[[], np.ndarray]) -> np.ndarray:
-        """File ``kind`` of frame ``i``: kept, or ``read()`` (and kept if it fits)."""
-        arr = self._arrays.get((kind, i))
-        if arr is None:
-            arr = read_only(read())
-            with self._lock:
-                if (kind, i) not in self._arrays and self.used_bytes + arr.nbytes <= self.budget_bytes:
-                    self._arrays[(kind, i)] = arr
-                    self.used_bytes += arr.nbytes
-        return arr
+def decoded_files(cache_mb: float | None = None) -> DecodedFiles:
+    """A ``DecodedFiles`` of ``cache_mb`` MB, by default ``$F3RM_DRAKE_SCAN_CACHE_MB`` MB (else ``DEFAULT_CACHE_MB``)."""
+    if cache_mb is not None:
+        return DecodedFiles(int(cache_mb * 2**20))
+    value = os.environ.get(CACHE_MB_ENV, "").strip() or str(DEFAULT_CACHE_MB)
+    try:
+        mb = float(value)
+    except ValueError:
+        mb = -1.0
+    if not mb >= 0:
+        raise ValueError(f"${CACHE_MB_ENV} must be a number of MB >= 0 (0 keeps no decoded files), "
+                         f"not {value!r}")
+    return DecodedFiles(int(mb * 2**20))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,8 +149,8 @@ class ScanDataset:
         self.frames = frames
         self.depth_scale = depth_scale
         self.ground_truth = ground_truth
-        #: decoded files, shared by ``with_poses`` views; ``DecodedFiles.from_environment()`` by default
-        self.decoded = DecodedFiles.from_environment() if decoded is None else decoded
+        #: decoded files, shared by ``with_poses`` views; ``decoded_files()`` by default
+        self.decoded = decoded_files() if decoded is None else decoded
         self.point_cloud = point_cloud  # nerfstudio's ply_file_path, if given
         self.downscale = downscale  # the scan's files are read at 1/downscale of the size transforms.json gives
 
@@ -320,7 +246,7 @@ class ScanDataset:
             point_cloud = PointCloudFile(ply, world_from_nerf)
         gt_path = root / GROUND_TRUTH
         gt = read_json(gt_path, "scan ground truth") if gt_path.is_file() else None
-        decoded = DecodedFiles.from_environment() if cache_mb is None else DecodedFiles(int(cache_mb * 2**20))
+        decoded = decoded_files(cache_mb)
         return cls(root, intr, frames, float(meta.get("depth_unit_scale_factor", DEPTH_SCALE)), gt, decoded,
                    point_cloud, factor)
 
