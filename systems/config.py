@@ -1,11 +1,17 @@
 """Settings of the simulated station, the motion planner and a trial's execution (plain dataclasses,
-no Drake: a pipeline configuration loads without it)."""
+no Drake: a pipeline configuration loads without it), and where the station's bin stands."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+
+#: The bin grasped objects are dropped in (language protocol), beside the workspace: where the middle of
+#: its floor stands on the table (W), its size (walls' mid-planes, height) and its wall thickness (m).
+BIN_CENTER = np.array([0.35, -0.6, 0.0])
+BIN_SIZE = np.array([0.24, 0.18, 0.08])
+BIN_WALL = 0.01
 
 
 @dataclasses.dataclass
@@ -52,8 +58,8 @@ class PlanningConfig:
     #: Fractions of the Panda's joint velocity / acceleration limits.
     speed: float = 0.5
     approach_speed: float = 0.15
-    #: ... while the hand carries what it lifted (to the bin, to the rack): at ``speed`` a spoon held
-    #: by its bowl left the hand on the way to the bin, at 0.25 it arrived (docs/evaluation.md).
+    #: ... while the hand carries what it lifted (to the bin, to the rack), slower so that it stays in
+    #: the hand (docs/evaluation.md).
     carry_speed: float = 0.25
     #: A motion that starts in (or too near) contact, where the last one left the hand (an object that
     #: slipped against the fingers, one left on the bin's rim), first lifts the gripper straight up by the

@@ -27,7 +27,7 @@ from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomia
 
 from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 from f3rm_drake.systems.config import PlanningConfig
-from f3rm_drake.systems.controllers import (
+from f3rm_drake.systems.world import (
     ARM_DOFS,
     FINGER_OPEN,
     HAND_BODIES,
@@ -158,6 +158,19 @@ class ScenePlanner:
 
     def object_bodies(self, name: str) -> list:
         return [self.plant.get_body(b) for b in self.plant.GetBodyIndices(self.objects[name])]
+
+    def objects_near(self, p_W: np.ndarray, radius: float) -> list[str]:
+        """Objects with collision geometry within ``radius`` of ``p_W``, sorted."""
+        sg = self.diagram.scene_graph()
+        query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(self._context))
+        inspector = query.inspector()
+        near = set()
+        for d in query.ComputeSignedDistanceToPoint(np.asarray(p_W, float), radius):
+            body = self.plant.GetBodyFromFrameId(inspector.GetFrameId(d.id_G))
+            for name, instance in self.objects.items():
+                if body.model_instance() == instance:
+                    near.add(name)
+        return sorted(near)
 
     @contextlib.contextmanager
     def allowing_contact(self, objects: Sequence[str]) -> Iterator[None]:

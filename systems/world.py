@@ -3,31 +3,36 @@
 World frame W = ``panda_link0`` (robot base); the table top is z = 0.
 Scene objects (``f3rm_drake.scenes``) are added on top by model directives
 (``add_scene``), each part's visual getting its render label from ``scene.json``.
+The world grasps are executed and planned in (``build_world_plant``) adds pads
+on the fingertips and the bin beside the workspace.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from pydrake.geometry import (
     AddCompliantHydroelasticProperties,
-    LightParameter,
-    RenderEngineVtkParams,
     AddContactMaterial,
+    AddRigidHydroelasticProperties,
     Box,
+    CollisionFilterDeclaration,
     GeometryInstance,
+    LightParameter,
     MakePhongIllustrationProperties,
     PerceptionProperties,
     ProximityProperties,
+    RenderEngineVtkParams,
     RenderLabel,
     Rgba,
     Role,
 )
 from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import LoadModelDirectives, Parser, ProcessModelDirectives
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
-from pydrake.multibody.parsing import LoadModelDirectives, ProcessModelDirectives
 from pydrake.multibody.tree import ModelInstanceIndex
 
 from f3rm_drake.io import read_json
@@ -35,22 +40,41 @@ from f3rm_drake.scenes.generate import DIRECTIVES_FILE, SCENE_FILE, SCENE_FORMAT
 from f3rm_drake.scenes.labels import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
 from f3rm_drake.scenes.sdf import BODY_LINK, SCENE_PACKAGE
 from f3rm_drake.scenes.textures import table_texture_file
+from f3rm_drake.systems.config import BIN_CENTER, BIN_SIZE, BIN_WALL
 from f3rm_drake.systems.drake_models import ENV_VAR, PANDA_URL, make_parser
 
 #: Render labels (saved in scan label images): 0 background, 50 table top,
 #: 60 robot (arm, hand, selfie stick, camera), 100 and up scene object parts
 #: (defined in ``f3rm_drake.scenes.labels``, re-exported here).
-__all__ = ["BACKGROUND_LABEL", "FIRST_OBJECT_LABEL", "ROBOT_LABEL", "TABLE_LABEL", "World", "add_panda",
-           "add_scene", "add_table", "add_world", "load_scene_ground_truth", "register_labelled_geometry",
-           "render_engine_params", "set_render_label"]
+__all__ = ["ARM_DOFS", "BACKGROUND_LABEL", "FINGER_BODIES", "FINGER_OPEN", "FIRST_OBJECT_LABEL", "HAND_BODIES",
+           "Q_HOME", "ROBOT_LABEL", "TABLE_LABEL", "ObjectAdder", "World", "add_bin", "add_finger_pads",
+           "add_panda", "add_scene", "add_table", "add_world", "body_key", "build_world_plant",
+           "exclude_hand_self_collisions", "free_bodies", "load_scene_ground_truth", "place_objects",
+           "register_labelled_geometry", "render_engine_params", "set_render_label"]
 #: Table extent in W: the top face is z = 0.
 TABLE_MIN = np.array([-0.35, -0.75, -0.05])
 TABLE_MAX = np.array([1.05, 0.75, 0.0])
 TABLE_RGBA = (0.62, 0.47, 0.33, 1.0)
-#: Mean colour of the table's wood texture (cameras see the texture, Meshcat TABLE_RGBA). The
-#: camera renders a texture darker than the same diffuse colour: this one gives a mean table
-#: pixel of (0.60, 0.50, 0.37), against (0.66, 0.58, 0.50) for a TABLE_RGBA table.
+#: Mean colour of the table's wood texture (cameras see the texture, Meshcat TABLE_RGBA); lighter than
+#: TABLE_RGBA because the camera renders a texture darker than the same diffuse colour.
 TABLE_TEXTURE_RGB = (0.93, 0.86, 0.72)
+#: ``add_objects(plant, parser) -> {object name: model instance}`` adds scene objects.
+ObjectAdder = Callable[[MultibodyPlant, Parser], dict[str, ModelInstanceIndex]]
+
+#: Panda arm joints (7) then the two finger joints.
+ARM_DOFS = 7
+#: Ready configuration above the table (the "home" pose): trials start there, scan IK restarts around it.
+Q_HOME = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, np.pi / 4])
+#: Finger joint position (each finger, metres) when the hand is open.
+FINGER_OPEN = 0.04
+FINGER_BODIES = ("panda_leftfinger", "panda_rightfinger")
+HAND_BODIES = ("panda_hand",) + FINGER_BODIES
+#: Flat rubber-like pads on the fingertips (the URDF has only two spheres per
+#: finger, which let a grasped object spin): (centre in finger frame, size).
+PAD_CENTER_Y = 0.006
+PAD_SIZE = (0.02, 0.022, 0.024)
+PAD_CENTER_Z = 0.046
+PAD_FRICTION = CoulombFriction(1.0, 0.9)
 
 
 def render_engine_params() -> RenderEngineVtkParams:
@@ -192,3 +216,82 @@ def add_scene(plant: MultibodyPlant, parser, scene_dir, truth: dict | None = Non
             for part in obj["parts"]:
                 set_render_label(plant, scene_graph, body, part["label"], names={part["name"]})
     return instances
+
+
+def add_finger_pads(plant: MultibodyPlant, panda: ModelInstanceIndex) -> None:
+    """Adds a flat collision pad inside each fingertip (call before ``Finalize``)."""
+    for name, sign in zip(FINGER_BODIES, (1.0, -1.0)):
+        body = plant.GetBodyByName(name, panda)
+        props = ProximityProperties()
+        AddContactMaterial(friction=PAD_FRICTION, properties=props)
+        AddRigidHydroelasticProperties(resolution_hint=0.01, properties=props)
+        X_FP = RigidTransform([0.0, sign * PAD_CENTER_Y, PAD_CENTER_Z])
+        plant.RegisterCollisionGeometry(body, X_FP, Box(*PAD_SIZE), f"{name}_pad", props)
+
+
+def exclude_hand_self_collisions(plant: MultibodyPlant, scene_graph, panda: ModelInstanceIndex,
+                                 context=None) -> None:
+    """Filters contacts among the hand and its fingers (they touch when closed on nothing)."""
+    bodies = [plant.GetBodyByName(n, panda) for n in HAND_BODIES]
+    declaration = CollisionFilterDeclaration().ExcludeWithin(
+        plant.CollectRegisteredGeometries(bodies))
+    if context is None:
+        scene_graph.collision_filter_manager().Apply(declaration)
+    else:
+        scene_graph.collision_filter_manager(context).Apply(declaration)
+
+
+def add_bin(plant: MultibodyPlant) -> ModelInstanceIndex:
+    """Welds an open box (floor + 4 walls) at ``BIN_CENTER`` on the table."""
+    instance = plant.AddModelInstance("bin")
+    body = plant.AddRigidBody("bin_link", instance)
+    plant.WeldFrames(plant.world_frame(), body.body_frame(), RigidTransform(BIN_CENTER))
+    (sx, sy, sz), w = BIN_SIZE, BIN_WALL
+    pieces = {"floor": ((sx, sy, w), (0, 0, w / 2)),
+              "wall_px": ((w, sy, sz), (sx / 2, 0, sz / 2)), "wall_nx": ((w, sy, sz), (-sx / 2, 0, sz / 2)),
+              "wall_py": ((sx, w, sz), (0, sy / 2, sz / 2)), "wall_ny": ((sx, w, sz), (0, -sy / 2, sz / 2))}
+    for name, (size, p) in pieces.items():
+        props = ProximityProperties()
+        AddContactMaterial(friction=CoulombFriction(0.6, 0.5), properties=props)
+        plant.RegisterCollisionGeometry(body, RigidTransform(p), Box(*size), f"bin_{name}", props)
+        plant.RegisterVisualGeometry(body, RigidTransform(p), Box(*size), f"bin_{name}_visual",
+                                     np.array([0.2, 0.35, 0.7, 1.0]))
+    return instance
+
+
+def build_world_plant(plant: MultibodyPlant, scene_graph, add_objects: ObjectAdder | None
+                      ) -> tuple[World, dict[str, ModelInstanceIndex]]:
+    """Panda (with finger pads) + table + bin + scene objects in ``plant``, not finalised."""
+    parser = make_parser(plant)
+    world = add_world(plant, parser)
+    add_finger_pads(plant, world.panda)
+    add_bin(plant)
+    objects = add_objects(plant, parser) if add_objects is not None else {}
+    return world, objects
+
+
+def free_bodies(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list:
+    """Bodies of ``instance`` that are no joint's child (before ``Finalize``: they will float)."""
+    children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(instance)}
+    return [plant.get_body(b) for b in plant.GetBodyIndices(instance) if b not in children]
+
+
+def body_key(plant: MultibodyPlant, body) -> str:
+    """``model instance::body`` name, unique within a plant."""
+    return f"{plant.GetModelInstanceName(body.model_instance())}::{body.name()}"
+
+
+def place_objects(plant: MultibodyPlant, objects: dict[str, ModelInstanceIndex],
+                  poses: dict[str, RigidTransform] | None, weld: set[str] | None) -> None:
+    """Puts each object's free bodies at ``poses[body_key]`` (default: where the scene
+    put them), welded to the world if ``weld`` is None or names the object, else
+    floating. Call before ``Finalize``."""
+    for name, instance in objects.items():
+        for body in free_bodies(plant, instance):
+            X_WB = (poses or {}).get(body_key(plant, body))
+            if X_WB is None:
+                X_WB = plant.GetDefaultFloatingBaseBodyPose(body)
+            if weld is None or name in weld:
+                plant.WeldFrames(plant.world_frame(), body.body_frame(), X_WB)
+            else:
+                plant.SetDefaultFloatingBaseBodyPose(body, X_WB)

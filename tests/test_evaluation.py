@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from f3rm_drake.evaluation import harness, tables
-from f3rm_drake.evaluation.protocols import fewshot_trials, judged_task, language_queries, language_sessions
+from f3rm_drake.evaluation.judging import judged_task
+from f3rm_drake.evaluation.protocols import fewshot_trials, language_queries, language_sessions
 
 CALLS = []
 

@@ -17,9 +17,9 @@ from pydrake.multibody.tree import SpatialInertia
 from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 from f3rm_drake.scenes.shapes import gripper_pose
 from f3rm_drake.systems.config import ExecutionConfig, PlanningConfig
-from f3rm_drake.systems.controllers import Q_HOME
 from f3rm_drake.systems.execution import TrialScene, execute_grasp
 from f3rm_drake.systems.planning import ScenePlanner, gripper_offset, lifted
+from f3rm_drake.systems.world import Q_HOME
 
 #: Short holds keep the tests fast; the judging logic is the same.
 FAST = ExecutionConfig(hold_time=0.5, settle_time=0.1)
@@ -95,7 +95,7 @@ def test_handle_grasp_for_lip_task_is_wrong_part(mug_scene):
 
 
 def test_a_grasped_object_is_dropped_into_the_bin(mug_scene):
-    from f3rm_drake.evaluation.harness import object_in_bin
+    from f3rm_drake.evaluation.judging import object_in_bin
     from f3rm_drake.systems.execution import Trial
 
     trial = Trial(mug_scene, FAST)
@@ -114,9 +114,10 @@ def test_a_grasped_object_is_dropped_into_the_bin(mug_scene):
 def test_a_drop_goes_beside_what_stands_at_the_bin_centre():
     """A post stands at the bin's centre, higher than the held mug's bottom: the mug is let go over a
     quarter of the bin at the height it was carried at (not raised over the post), and lands in it."""
-    from f3rm_drake.evaluation.harness import object_in_bin
-    from f3rm_drake.systems.controllers import BIN_CENTER
-    from f3rm_drake.systems.execution import DROP_RAISES, Trial
+    from f3rm_drake.evaluation.judging import object_in_bin
+    from f3rm_drake.systems.config import BIN_CENTER
+    from f3rm_drake.systems.execution import Trial
+    from f3rm_drake.systems.motions import DROP_RAISES
 
     def add_mug_and_post(plant, parser):
         post = plant.AddRigidBody("post", plant.AddModelInstance("post"), SpatialInertia.SolidBoxWithMass(

@@ -27,7 +27,8 @@ from typing import Callable
 from tqdm import tqdm
 
 from f3rm_drake.evaluation import tables
-from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, judged_task, language_queries, scene_name
+from f3rm_drake.evaluation.judging import judged_task, object_in_bin
+from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, language_queries, scene_name
 from f3rm_drake.io import atomic_write_bytes, atomic_write_json, read_json
 
 RECORD_FORMAT = "f3rm-drake-trial"
@@ -151,22 +152,6 @@ def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
     return {**_base_record(spec, config), "success": outcome.success, "reason": outcome.reason,
             "target": outcome.target, "num_candidates": len(result.grasps), "inference_reason": result.reason,
             "outcome": outcome.to_json(), "stage_seconds": dict(times)}
-
-
-#: How high (m) above the bin's floor an object's origin may rest and still count as in the bin:
-#: objects dropped later land on those already in it (a mug on a cup: 10 cm).
-BIN_PILE_HEIGHT = 0.2
-
-
-def object_in_bin(p_W) -> bool:
-    """Whether an object origin at ``p_W`` (at rest) lies in the bin: within its walls, at most
-    ``BIN_PILE_HEIGHT`` above its floor."""
-    import numpy as np
-
-    from f3rm_drake.systems.controllers import BIN_CENTER, BIN_SIZE
-
-    d = np.asarray(p_W) - BIN_CENTER
-    return bool(np.all(np.abs(d[:2]) < 0.5 * BIN_SIZE[:2]) and d[2] < BIN_PILE_HEIGHT)
 
 
 def run_language_session(spec: dict, out: Path, config) -> dict:

@@ -7,7 +7,8 @@
   paper's categories (colour, material, relational, general, OOD) generated
   from each scene's ground-truth attributes; the few-shot demos serve as the
   tasks retrieved by text; queries in one scene run in a row without
-  rescanning, each grasped object dropped in the bin.
+  rescanning, each grasped object dropped in the bin (how each is judged:
+  ``judging``).
 
 A spec holds everything needed to replay a trial: the scene family, seed,
 role and distractor count of its scene and of its demo scenes.
@@ -15,10 +16,9 @@ role and distractor count of its scene and of its demo scenes.
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
+from f3rm_drake.evaluation.judging import PLACE_TASKS
 from f3rm_drake.scenes import TASK_FAMILIES
 
 PROTOCOLS = ("fewshot", "language")
@@ -33,26 +33,8 @@ RELATION_MARGIN = 0.05
 LANGUAGE_CATEGORIES = ("color", "material", "relational", "general", "ood")
 #: Categories the demos cover (paper: mugs, screwdrivers, caterpillar, cups / racks).
 DEMO_CATEGORIES = ("mug", "screwdriver", "caterpillar", "cup", "drying rack")
-#: Grasp tasks used for language retrieval (the place task needs a held cup).
-LANGUAGE_TASKS = tuple(t for t in TASK_FAMILIES if t != "cup_on_rack")
-#: Judging task of a language query that names no part: the named object held, any part (paper Sec. 4.3).
-LANGUAGE_JUDGE = "language"
-#: Words of a query that name the part of a grasp task.
-TASK_PART_WORDS = {"mug_lip": ("lip", "rim"), "mug_handle": ("handle",), "caterpillar_ear": ("ear", "ears"),
-                   "screwdriver_handle": ("handle",)}
-
-
-def judged_task(query: str, retrieved_task: str | None) -> str:
-    """The task a text-query grasp is judged by: ``"language"`` (the named object
-    lifted and held, by any part) unless the query names a part ("the mug's
-    handle"), then the grasp task of that part, on the object it names when it
-    names one (the retrieved task when several fit)."""
-    words = set(re.findall(r"[a-z]+", query.lower()))
-    named = [t for t, part_words in TASK_PART_WORDS.items() if words & set(part_words)]
-    if not named:
-        return LANGUAGE_JUDGE
-    candidates = [t for t in named if t.split("_")[0] in words] or named  # the object named too
-    return retrieved_task if retrieved_task in candidates else candidates[0]
+#: Grasp tasks used for language retrieval (a place task needs a held object).
+LANGUAGE_TASKS = tuple(t for t in TASK_FAMILIES if t not in PLACE_TASKS)
 
 
 def scene_spec(family: str, seed: int, role: str = "test", num_distractors: int = NUM_DISTRACTORS) -> dict:
