@@ -74,13 +74,10 @@ from f3rm_drake.systems.selfie_stick import (
     labels_to_ids,
     robot_bodies,
 )
-from f3rm_drake.systems.world import add_panda, add_scene, add_world, load_scene_ground_truth
+from f3rm_drake.systems.world import ARM_DOFS, Q_HOME, add_panda, add_scene, add_world, load_scene_ground_truth
 
 MODES = ("kinematic", "dynamic")
 GROUND_TRUTH_FORMAT, GROUND_TRUTH_VERSION = "f3rm-drake-ground-truth", 1
-#: Arm configuration the IK falls back to (restarts are drawn around it).
-Q_READY = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, np.pi / 4])
-NUM_ARM_JOINTS = 7
 #: Closest the robot (arm, stick, camera) may come to the scene, metres.
 MIN_DISTANCE = 0.02
 IK_RESTARTS = 12
@@ -265,7 +262,7 @@ def solve_view_configurations(station: ScanStation, context, X_WC_desired: np.nd
     image roll within 30 deg of upright, joint limits, and at least
     ``MIN_DISTANCE`` between the robot and the scene. Each view is seeded
     with the previous solution (smooth motion), then restarts around
-    ``Q_READY``. Raises :class:`ScanUnreachableError` naming the view.
+    ``Q_HOME``. Raises :class:`ScanUnreachableError` naming the view.
     ``context`` (a root context) is used as scratch and left unchanged.
     """
     plant, panda, camera = station.plant, station.panda, station.stick.camera_frame
@@ -275,7 +272,7 @@ def solve_view_configurations(station: ScanStation, context, X_WC_desired: np.nd
     q_all = plant.GetPositions(plant_context)
     arm = _position_indices(plant, panda)
     others = np.setdiff1d(np.arange(plant.num_positions()), arm)
-    q_ready = np.concatenate([Q_READY, np.full(len(arm) - NUM_ARM_JOINTS, FINGER_GRIP_POSITION)])
+    q_ready = np.concatenate([Q_HOME, np.full(len(arm) - ARM_DOFS, FINGER_GRIP_POSITION)])
     q_prev = q_ready
     rng = np.random.default_rng(0)
     solutions = []
@@ -290,7 +287,7 @@ def solve_view_configurations(station: ScanStation, context, X_WC_desired: np.nd
                                     RotationMatrix(), np.radians(MAX_ROLL_DEG))
         ik.AddMinimumDistanceLowerBoundConstraint(MIN_DISTANCE, 2.5 * MIN_DISTANCE)
         prog = ik.prog()
-        fingers = arm[NUM_ARM_JOINTS:]
+        fingers = arm[ARM_DOFS:]
         prog.AddBoundingBoxConstraint(FINGER_GRIP_POSITION, FINGER_GRIP_POSITION, q[fingers])
         if len(others):
             prog.AddBoundingBoxConstraint(q_all[others], q_all[others], q[others])
@@ -326,7 +323,7 @@ def _ik_seeds(q_prev: np.ndarray, q_ready: np.ndarray, p_WC: np.ndarray, rng: np
     yield q_turned
     for _ in range(IK_RESTARTS - 2):
         q = q_turned.copy()
-        q[:NUM_ARM_JOINTS] += rng.uniform(-1.0, 1.0, NUM_ARM_JOINTS)
+        q[:ARM_DOFS] += rng.uniform(-1.0, 1.0, ARM_DOFS)
         yield q
 
 
