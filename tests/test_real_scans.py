@@ -216,7 +216,7 @@ def test_fusion_recovers_depth_of_a_scan_through_a_lens(tiny_scan, tmp_path):
     (tmp_path / "lens" / "ground_truth.json").write_text(json.dumps({"workspace": gt["workspace"]}))
     cfg = FusionConfig(steps=2)
     field = train_field(tmp_path / "lens", "density", "fusion", config=cfg, progress=False)
-    # 1.6 mm, as on the pinhole scan; 9.9 mm when the same files are read as pinhole images
+    # under 3 mm only with the lens undone: read as pinhole images, the same files are about 1 cm off
     assert field.metrics["depth_error_median_m"] < 0.003, field.metrics
 
 
@@ -450,5 +450,5 @@ def test_a_field_trained_downscaled_renders_the_full_size_views(tiny_scan, tmp_p
     assert metrics["depth_error_median_m"] < 0.005 and metrics["feature_cosine_mean"] > 0.9, metrics
     full = ScanDataset.load(tiny_scan)  # the field renders the held-out views at their full size too
     at_full_size = evaluate_field(load_field(out), full, split_frames(len(full))[1], None)
-    # 1.6 mm; 4.2 mm with the principal point half a (small) pixel off, 9.3 mm one pixel off
+    # under 3 mm only with the intrinsics scaled exactly: half a (small) pixel off in the principal point is 4 mm
     assert at_full_size["depth_error_median_m"] < 0.003, at_full_size
