@@ -12,14 +12,17 @@ import torch
 
 from f3rm_drake.frames import WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.grasping import (
-    Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
-    make_demos_from_ground_truth, make_task, retrieve_task, save_demos,
+    PRESETS, Demo, GraspResult, InferenceConfig, Task, collision_free_mask, infer_language, infer_poses, load_demos,
+    make_demos_from_ground_truth, make_task, preset, retrieve_task, save_demos,
 )
 from f3rm_drake.grasping.gripper import hand_collision_points, hand_lowest_point, hand_meshes
+from f3rm_drake.grasping.language import split_relation
+from f3rm_drake.grasping.optimisation import evaluate, pose_cost
+from f3rm_drake.grasping.proposals import build_cache, occupied_voxels, propose
+from f3rm_drake.grasping.run import InferenceRun
 from f3rm_drake.grasping.synthetic import (
     BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )
-from f3rm_drake.grasping.inference import split_relation
 
 WS = ((0.2, -0.2, 0.005), (0.6, 0.2, 0.2))
 DIM = 32
@@ -117,7 +120,7 @@ def test_collision_rejects_a_hand_inside_geometry_and_keeps_a_free_one():
 
 def test_a_hand_reaching_below_the_floor_is_rejected_though_its_fingers_are_not_checked():
     far = BlobField(np.array([[0.7, 0.3, 0.3]]), 0.008, BODY[None], bounds=WS)  # nothing near the hand
-    cfg = InferenceConfig.language(**FAST)  # the palm alone is checked against density
+    cfg = preset("paper-language", **FAST)  # the palm alone is checked against density
     assert not cfg.collision_include_fingers and cfg.hand_floor == WORKSPACE_MIN[2]
     tip = 0.0089  # the fingertips end this far past G along the approach
     down = np.diag([1.0, -1.0, -1.0])
@@ -145,21 +148,32 @@ def test_optimised_poses_are_kept_above_the_floor_not_rejected_below_it(handle_t
 
 
 def test_proposals_in_collision_are_dropped_before_optimisation(handle_task):
-    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
-
     field = mug_field(TEST_POSE)
     free_fraction = {}
     for before in (False, True):
         cfg = InferenceConfig(**FAST, collision_before_optimisation=before)
-        pipe = _Pipeline(field, cfg)
-        voxels, _ = pipe.occupied_voxels()
+        run = InferenceRun(field, cfg)
+        voxels, _, _ = occupied_voxels(run)
         Z = torch.as_tensor(handle_task.embedding(cfg.voxel_size))
-        t, R, _ = pipe.propose(voxels, torch.as_tensor(handle_task.query_points), _pose_cost(Z, None))
+        t, R, _ = propose(run, voxels, torch.as_tensor(handle_task.query_points), pose_cost(Z))
         X = np.tile(np.eye(4), (len(t), 1, 1))
         X[:, :3, :3], X[:, :3, 3] = R.numpy(), t.numpy()
         assert len(X) == cfg.max_poses
         free_fraction[before] = collision_free_mask(field, X, cfg).mean()
     assert free_fraction[True] == 1.0 and free_fraction[False] < 0.9, free_fraction
+
+
+def test_presets_are_named_settings_of_the_inference_config():
+    assert list(PRESETS) == ["paper-fewshot", "paper-language", "fewshot", "language"]
+    assert preset("paper-fewshot") == InferenceConfig()
+    paper, pipeline = preset("paper-language"), preset("language", steps=7)
+    assert (paper.steps, paper.lr, paper.max_poses, paper.collision_include_fingers) == (200, 2e-3, 128, False)
+    assert (pipeline.steps, pipeline.lr, pipeline.rotations_per_voxel, pipeline.retrieval) == (7, 2e-3, 32, "fit")
+    assert preset("fewshot").rotations_per_voxel == 32 and pipeline.relations and pipeline.language_focus == 0.1
+    with pytest.raises(ValueError, match="paper-language"):
+        preset("paper")
+    with pytest.raises(ValueError, match="workspace"):
+        InferenceConfig(workspace=((0, 0, 0), (1, 1))).validate()
 
 
 def test_hand_voxels_match_the_box_fallback():
@@ -175,7 +189,7 @@ ENCODER = LookupTextEncoder({"the mug handle": HANDLE, "the mug body": BODY}, DI
 
 def test_retrieval_and_language_guided_inference(handle_task, body_task):
     field = mug_field(TEST_POSE, extra=DISTRACTOR)
-    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
+    cfg = preset("paper-language", **{**FAST, "steps": 40})
     result = infer_language(field, [body_task, handle_task], "the mug handle", ENCODER, cfg)
     assert result.task == "mug_handle" and result.retrieved_task == "mug_handle"
     assert result.retrieval["method"] == "text"
@@ -196,7 +210,7 @@ def test_fit_retrieval_picks_the_task_whose_demo_geometry_fits_the_named_object(
     handle, lip = (t.retrieval_feature(0.0075) / np.linalg.norm(t.retrieval_feature(0.0075))
                    for t in (handle_task, body_task))
     encoder = LookupTextEncoder({"the bowl": handle + 0.8 * lip}, DIM)
-    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
+    cfg = preset("paper-language", **{**FAST, "steps": 40})
     by_text = infer_language(bowl, [body_task, handle_task], "the bowl", encoder, cfg)
     assert by_text.task == "mug_handle" and "fit" not in by_text.retrieval
     by_fit = infer_language(bowl, [body_task, handle_task], "the bowl", encoder,
@@ -226,7 +240,7 @@ def test_language_focus_proposes_on_the_named_object_not_on_what_the_demos_fit(h
     # Proposing only near the best query similarity keeps the search on the bowl.
     field = mug_field(TEST_POSE, extra=bowl_blobs(np.array([0.28, -0.13])))
     encoder = LookupTextEncoder({"the bowl": BOWL + 0.6 * HANDLE}, DIM)
-    cfg = InferenceConfig.language(**{**FAST, "steps": 40})
+    cfg = preset("paper-language", **{**FAST, "steps": 40})
 
     def distance_to_bowl(result):
         assert result.grasps, result.reason
@@ -255,7 +269,7 @@ def test_relational_query_grasps_the_mug_next_to_the_bowl(body_task, bowl_near):
     bowl_xy = mugs[bowl_near] + [0.0, 0.11 if bowl_near == 0 else -0.11]
     field = mug_field(*[X_z(np.pi, [*m, 0.0]) for m in mugs], extra=bowl_blobs(bowl_xy))
     encoder = LookupTextEncoder({"the mug": BODY, "the bowl": BOWL}, DIM)
-    cfg = InferenceConfig.language(**{**FAST, "steps": 40}, relations=True)
+    cfg = preset("paper-language", **{**FAST, "steps": 40}, relations=True)
     result = infer_language(field, [body_task], "the mug next to the bowl", encoder, cfg)
     assert result.retrieval["relation"] == {"target": "the mug", "anchor": "the bowl", "anchor_found": True}
     assert result.grasps, result.reason
@@ -348,20 +362,17 @@ def test_task_and_grasp_commands(monkeypatch, tmp_path, handle_task):
 
 
 def test_feature_cache_matches_exact_field_costs(handle_task):
-    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
-
     field = mug_field(TEST_POSE)
-    pipe = _Pipeline(field, InferenceConfig(**FAST))
-    pipe.occupied_voxels()
+    run = InferenceRun(field, InferenceConfig(**FAST))
+    _, _, grid = occupied_voxels(run)
     Z = torch.as_tensor(handle_task.embedding(0.0075))
     qp = torch.as_tensor(handle_task.query_points)
     X = TEST_POSE @ mug_handle_grasp()
     t = torch.as_tensor(X[:3, 3], dtype=torch.float32)[None] + torch.tensor([[0.0, 0.0, 0.0], [0.004, -0.003, 0.002],
                                                                              [0.02, 0.0, 0.0]])
     R = torch.as_tensor(X[:3, :3], dtype=torch.float32).expand(3, 3, 3)
-    cached = pipe.evaluate(t, R, torch.zeros_like(t), qp, _pose_cost(Z, pipe.build_cache(Z)), backward=False)
-    pipe.cache = None
-    exact = pipe.evaluate(t, R, torch.zeros_like(t), qp, _pose_cost(Z, None), backward=False)
+    cached = evaluate(run, t, R, torch.zeros_like(t), qp, pose_cost(Z, build_cache(run, grid, Z)), backward=False)
+    exact = evaluate(run, t, R, torch.zeros_like(t), qp, pose_cost(Z), backward=False)
     assert exact[0] < -0.95 and exact[2] > exact[0] + 0.05  # the right pose is best, 2 cm off is worse
     np.testing.assert_allclose(cached.numpy(), exact.numpy(), atol=0.03)
 
@@ -381,16 +392,14 @@ class _TrainableField:
 
 
 def test_pose_optimisation_without_the_cache_leaves_the_fields_parameters_alone(handle_task):
-    from f3rm_drake.grasping.inference import _Pipeline, _pose_cost
-
     field = _TrainableField(mug_field(TEST_POSE))
-    pipe = _Pipeline(field, InferenceConfig(**FAST, feature_cache=False))
+    run = InferenceRun(field, InferenceConfig(**FAST, feature_cache=False))
     X = TEST_POSE @ mug_handle_grasp()
     t = (torch.as_tensor(X[:3, 3], dtype=torch.float32)[None] + torch.tensor([[0.004, -0.003, 0.002]])).requires_grad_()
     omega = torch.zeros_like(t, requires_grad=True)
     R = torch.as_tensor(X[:3, :3], dtype=torch.float32)[None]
     Z = torch.as_tensor(handle_task.embedding(0.0075))
-    pipe.evaluate(t, R, omega, torch.as_tensor(handle_task.query_points), _pose_cost(Z, None), backward=True)
+    evaluate(run, t, R, omega, torch.as_tensor(handle_task.query_points), pose_cost(Z), backward=True)
     assert t.grad.abs().sum() > 0 and omega.grad.abs().sum() > 0
     assert field.scale.grad is None  # no gradient of the field's weights computed or kept
 

@@ -19,7 +19,7 @@ import torch
 
 from f3rm_drake.bench.common import PeakMemory, print_table
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
-from f3rm_drake.grasping import Demo, InferenceConfig, infer_language, infer_poses, make_task
+from f3rm_drake.grasping import Demo, infer_language, infer_poses, make_task, preset
 from f3rm_drake.grasping.synthetic import (
     BlobField, DenseGridField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
 )
@@ -76,9 +76,9 @@ def main(argv: list[str]) -> int:
     handle_grasps = [X @ mug_handle_grasp() for X in test_mugs]  # any mug's handle is a right answer
     rows = []
     common = {"device": args.device, "feature_cache": not args.exact}
-    runs = [("demo", lambda: infer_poses(test, task, InferenceConfig(**common))),
+    runs = [("demo", lambda: infer_poses(test, task, preset("paper-fewshot", **common))),
             ("language", lambda: infer_language(test, [lip_task, task], "the mug handle", encoder,
-                                                InferenceConfig.language(**common)))]
+                                                preset("paper-language", **common)))]
     for name, fn in runs:
         fn()  # warm-up (allocator, hand voxels, kernels)
         cpu0 = time.process_time()

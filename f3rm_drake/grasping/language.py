@@ -1,0 +1,188 @@
+"""Language-guided inference (paper Sec. 3.3, App. F): :func:`infer_language` for a free-text query.
+
+The query (with ``relations``, the target A of "A next to B") retrieves a task by
+text or by fit; the occupied voxels closer to it than to every negative (LERF's
+and sampled object names; with relations also B) are kept, proposals start on
+them (on the piece of A nearest to B; with ``language_focus`` near the best
+query similarity) and optimise J_lang = C_q J_pose.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from f3rm_drake.fields.base import FeatureField
+from f3rm_drake.grasping.collision import free_grasps
+from f3rm_drake.grasping.config import InferenceConfig, preset
+from f3rm_drake.grasping.inference import GraspResult, check_inputs, close_result, finish_result
+from f3rm_drake.grasping.optimisation import language_cost, optimise, rank
+from f3rm_drake.grasping.proposals import VoxelGrid, build_cache, occupied_voxels, propose
+from f3rm_drake.grasping.run import InferenceRun
+from f3rm_drake.grasping.task import Task
+
+#: Object names sampled as extra negatives (paper App. F).
+NEGATIVE_OBJECT_NAMES = ("mug", "cup", "bowl", "screwdriver", "caterpillar", "marker", "tape", "spoon",
+                         "fork", "apple", "box", "bottle", "rack", "table", "toy", "brush")
+#: Words that make a query relational with ``InferenceConfig.relations``: "<target> <word> <anchor>".
+RELATION_WORDS = ("next to", "beside", "near")
+
+
+def check_query(query) -> str:
+    """The stripped query; ValueError when it is empty or whitespace."""
+    if not isinstance(query, str) or not query.strip():
+        raise ValueError(f"the language query is empty ({query!r}); name the object, e.g. 'the blue mug'")
+    return query.strip()
+
+
+def split_relation(query: str) -> tuple[str, str] | None:
+    """("the mug", "the bowl") for "the mug next to the bowl" (first of ``RELATION_WORDS``), else None."""
+    for word in RELATION_WORDS:
+        target, sep, anchor = query.partition(f" {word} ")
+        if sep and target.strip() and anchor.strip():
+            return target.strip(), anchor.strip()
+    return None
+
+
+def sample_negatives(query: str, config: InferenceConfig) -> list[str]:
+    """LERF's negatives plus sampled object names that share no word with ``query``."""
+    words = set(query.lower().split())
+    names = [n for n in NEGATIVE_OBJECT_NAMES if not words & set(n.split())]
+    rng = np.random.default_rng(config.seed)
+    picked = rng.choice(len(names), size=min(config.num_sampled_negatives, len(names)), replace=False)
+    return list(config.negatives) + [names[i] for i in sorted(picked)]
+
+
+def retrieve_task(tasks: Sequence[Task], q: torch.Tensor, delta: float) -> tuple[Task, dict[str, float]]:
+    """The task whose query-point-averaged demo features have the highest cosine with ``q``, and every task's."""
+    F = torch.as_tensor(np.stack([t.retrieval_feature(delta) for t in tasks]), dtype=q.dtype, device=q.device)
+    sims = torch.nn.functional.cosine_similarity(F, q[None], dim=1)
+    scores = {t.name: float(s) for t, s in zip(tasks, sims)}
+    return tasks[int(torch.argmax(sims))], scores
+
+
+def _embed(run: InferenceRun, text_encoder: Callable[[list[str]], torch.Tensor], texts: list[str]) -> torch.Tensor:
+    """(len(texts), D) unit embeddings of ``texts``; ValueError when the encoder does not fit the field."""
+    with torch.no_grad():
+        emb = text_encoder(texts).to(run.device, run.dtype)
+    if emb.shape != (len(texts), run.field.feature_dim):
+        raise ValueError(f"the text encoder returned shape {tuple(emb.shape)}, expected "
+                         f"({len(texts)}, {run.field.feature_dim}) for teacher {run.field.teacher!r}")
+    return emb / emb.norm(dim=1, keepdim=True)
+
+
+def _closer_than_all(sims: torch.Tensor, positive: int, negatives: list[int], temperature: float) -> torch.Tensor:
+    """Voxels whose pairwise softmax probability of column ``positive`` is >= 0.5 against every ``negatives``."""
+    return torch.sigmoid((sims[:, positive:positive + 1] - sims[:, negatives]) / temperature).min(dim=1).values >= 0.5
+
+
+def _min_distance(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
+    """(len(a),) distance from each row of ``a`` to its nearest row of ``b``, in chunks of ``a``."""
+    per = max(1, chunk // max(1, len(b)))
+    return torch.cat([torch.cdist(a[i:i + per], b).min(dim=1).values for i in range(0, len(a), per)])
+
+
+def _anchor_voxels(voxels: torch.Tensor, sims: torch.Tensor, temperature: float) -> torch.Tensor:
+    """B's voxels: closer to B (the last column of ``sims``) than to A and every negative, in the upper
+    half of their cosine to B."""
+    b = sims.shape[1] - 1
+    in_b = _closer_than_all(sims, b, list(range(1, b)) + [0], temperature)
+    anchors, s_b = voxels[in_b], sims[in_b, b]
+    return anchors[s_b >= 0.5 * (s_b.max() + s_b.min())] if len(anchors) else anchors
+
+
+def _near_anchor(run: InferenceRun, grid: VoxelGrid, voxels: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    """(N,) mask of the piece of ``voxels`` that comes nearest to ``anchors``, within ``relation_radius``
+    of its voxel nearest to them."""
+    seed = int(torch.argmin(_min_distance(voxels, anchors, run.cfg.chunk_points)))
+    return grid.connected(voxels, seed) & ((voxels - voxels[seed]).norm(dim=1) <= run.cfg.relation_radius)
+
+
+def _search(run: InferenceRun, grid: VoxelGrid, task: Task, q: torch.Tensor, starts: torch.Tensor,
+            s_q: torch.Tensor) -> list[dict]:
+    """Proposals from ``starts``, J_lang optimisation (C_q normalised over the range of ``s_q``), ranking and
+    collision check of ``task``: the ranked grasps."""
+    cfg = run.cfg
+    Z = torch.as_tensor(task.embedding(cfg.voxel_size), device=run.device, dtype=run.dtype)
+    qp = torch.as_tensor(task.query_points, device=run.device, dtype=run.dtype)
+    s_min, s_range = s_q.min(), (s_q.max() - s_q.min()).clamp_min(1e-6)
+    cost = language_cost(Z, q, s_min, s_range, build_cache(run, grid, torch.cat([Z, q[None]])))
+    t, R0, _ = propose(run, starts, qp, cost)
+    run.lap("proposals")
+    t, R = optimise(run, t, R0, qp, cost)
+    t, R, costs = rank(run, t, R, qp, language_cost(Z, q, s_min, s_range))
+    run.lap("optimisation")
+    return free_grasps(run, t, R, costs)
+
+
+def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
+                   text_encoder: Callable[[list[str]], torch.Tensor],
+                   config: InferenceConfig | None = None) -> GraspResult:
+    """Ranked poses for a free-text ``query``: retrieve a task, filter voxels by language, optimise J_lang.
+
+    ``text_encoder`` maps a list of strings to L2-normalised (n, D) embeddings
+    in the field's feature space (``f3rm_drake.teachers.get_text_encoder``).
+    ``config`` defaults to ``preset("paper-language")``. ``result.retrieval`` holds
+    the method, each task's text cosine and, for ``"fit"``, each searched task's
+    best cost (None: no collision-free pose); with ``relations``, ``"relation"``
+    holds the query's target and anchor.
+    """
+    query = check_query(query)
+    cfg = config or preset("paper-language")
+    check_inputs(field, list(tasks), cfg)
+    run = InferenceRun(field, cfg)
+    negatives = sample_negatives(query, cfg)
+    relation = split_relation(query) if cfg.relations else None
+    texts = [relation[0] if relation else query] + negatives + ([relation[1]] if relation else [])
+    emb = _embed(run, text_encoder, texts)  # rows: q, negatives[, anchor]
+    q = emb[0]
+    _, text_scores = retrieve_task(list(tasks), q, cfg.voxel_size)
+    by_text = sorted(tasks, key=lambda t: -text_scores[t.name])  # stable: ties keep the given order
+    candidates = by_text[:cfg.retrieval_candidates] if cfg.retrieval == "fit" else by_text[:1]
+    run.lap("retrieval")
+    result = GraspResult(mode="language", grasps=[], task=candidates[0].name, query=query,
+                         teacher=candidates[0].teacher, retrieval={"method": cfg.retrieval, "text": text_scores})
+    if relation:
+        result.retrieval["relation"] = {"target": relation[0], "anchor": relation[1]}
+
+    voxels, feats, grid = occupied_voxels(run)
+    if len(voxels) == 0:
+        result.reason = f"no occupied voxel (alpha >= {cfg.alpha_free}) in the workspace"
+        return close_result(run, result)
+    sims = torch.nn.functional.normalize(feats, dim=1) @ emb.T
+    result.voxels, result.voxel_similarity = voxels.cpu().numpy(), sims[:, 0].float().cpu().numpy()
+    mask = _closer_than_all(sims, 0, list(range(1, len(texts))), cfg.softmax_temperature)
+    anchors = _anchor_voxels(voxels, sims, cfg.softmax_temperature) if relation else None
+    voxels, s_q = voxels[mask], sims[mask, 0]
+    run.counts["language_voxels"] = len(voxels)
+    run.lap("voxel_filter")
+    if len(voxels) == 0:
+        result.reason = (f"no occupied voxel is closer to {texts[0]!r} than to the negatives {texts[1:]}; "
+                         f"try another query")
+        return close_result(run, result)
+
+    starts, s_start = voxels, s_q
+    if relation:
+        run.counts["anchor_voxels"] = len(anchors)
+        result.retrieval["relation"]["anchor_found"] = bool(len(anchors))
+        if len(anchors):
+            near = _near_anchor(run, grid, voxels, anchors)
+            starts, s_start = voxels[near], s_q[near]
+            run.counts["relation_voxels"] = len(starts)
+    if cfg.language_focus is not None:
+        best = s_start.max()
+        starts = starts[s_start >= best - cfg.language_focus * (best - s_q.min())]
+        run.counts["focus_voxels"] = len(starts)
+
+    shared_counts, searched = dict(run.counts), []
+    for task in candidates:
+        run.counts = dict(shared_counts)
+        searched.append((task, _search(run, grid, task, q, starts, s_q), run.counts))
+    if cfg.retrieval == "fit":
+        result.retrieval["fit"] = {t.name: (g[0]["cost"] if g else None) for t, g, _ in searched}
+    fitted = [s for s in searched if s[1]]
+    task, grasps, run.counts = min(fitted, key=lambda s: s[1][0]["cost"]) if fitted else searched[0]
+    result.task, result.teacher = task.name, task.teacher
+    return finish_result(run, result, grasps)
