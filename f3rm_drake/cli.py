@@ -1,4 +1,4 @@
-"""``f3rm-drake`` console script: one sub-command per pipeline stage."""
+"""The f3rm-drake console script: F3RM feature fields for grasping in Drake, one sub-command per stage."""
 
 from __future__ import annotations
 
@@ -6,20 +6,21 @@ import argparse
 import importlib
 import sys
 
-#: sub-command name -> module in ``f3rm_drake.commands`` (imported lazily, so a
-#: heavy dependency of one stage never slows the others' start-up).
+#: sub-command name -> (module in ``f3rm_drake.commands``, one-line summary). The summary is both the
+#: line in ``f3rm-drake --help`` and the sub-command's own description; the module is imported only when
+#: its command runs, so a heavy dependency of one stage never slows the others' start-up.
 COMMANDS = {
-    "scan": "scan",
-    "align": "align",
-    "teachers": "teachers",
-    "features": "features",
-    "train": "train",
-    "view": "view",
-    "task": "task",
-    "grasp": "grasp",
-    "execute": "execute",
-    "eval": "evaluate",
-    "demo": "demo",
+    "scan": ("scan", "scan a generated scene with the Panda's selfie-stick camera"),
+    "align": ("align", "put a real scan's poses in the table frame W"),
+    "teachers": ("teachers", "list the teachers (dimension, kind, weights here)"),
+    "features": ("features", "compute (or reuse) a teacher's features of a scan"),
+    "train": ("train", "train a feature field (fusion or nerf) on a scan"),
+    "view": ("view", "write a Meshcat page of a trained field or of a scan"),
+    "task": ("task", "make a task (query points, demo features) from demos"),
+    "grasp": ("grasp", "infer ranked grasp poses from a task or a text query"),
+    "execute": ("execute", "execute ranked grasps on the simulated Panda and judge them"),
+    "eval": ("evaluate", "run the few-shot or language evaluation (resumable)"),
+    "demo": ("demo", "run the whole pipeline on a default scene"),
 }
 
 
@@ -28,16 +29,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="f3rm-drake", description=__doc__)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    # Only the chosen sub-command's module is imported.
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    for name, module in COMMANDS.items():
+    for name, (module, summary) in COMMANDS.items():
+        p = sub.add_parser(name, help=summary, description=summary)
         if name == chosen:
             mod = importlib.import_module(f"f3rm_drake.commands.{module}")
-            p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
-        else:
-            sub.add_parser(name, help=f"(see f3rm-drake {name} --help)")
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)

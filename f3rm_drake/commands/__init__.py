@@ -1,5 +1,5 @@
-"""CLI sub-commands. Each module here defines ``HELP``, ``add_arguments(parser)``
-and ``run(args) -> int``; ``f3rm_drake.cli`` lists them in ``COMMANDS``."""
+"""CLI sub-commands. Each module here defines ``add_arguments(parser)`` and ``run(args) -> int``, its heavy
+imports inside ``run``; ``f3rm_drake.cli.COMMANDS`` lists them with their one-line summaries."""
 
 import argparse
 

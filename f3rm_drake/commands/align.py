@@ -1,4 +1,4 @@
-"""``f3rm-drake align``: put a real scan's poses in a table frame (``world_from_nerf``)."""
+"""``f3rm-drake align``: put a real scan's poses in the table frame W (``world_from_nerf``)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,6 @@ import argparse
 import math
 
 from f3rm_drake.commands import add_downscale_argument
-
-HELP = ("find a world frame for a real scan from its depth, or without depth from its point cloud (nerfstudio's "
-        "ply_file_path): z up from the table plane, the objects at the workspace centre; written as "
-        "world_from_nerf in its transforms.json")
 
 
 def _scale(text: str) -> str | float:
@@ -23,7 +19,9 @@ def _scale(text: str) -> str | float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True,
-                        help="scan directory (nerfstudio transforms.json with depth, or with a ply_file_path)")
+                        help="scan directory (nerfstudio transforms.json with depth, or with a ply_file_path); its "
+                             "frame is written as world_from_nerf in its transforms.json: z up from the table plane, "
+                             "the objects at the workspace centre")
     parser.add_argument("--scale", type=_scale, default=1.0,
                         help="metres per unit of the poses: 1 for metric poses (a phone's), a number, or 'auto' "
                              "(from the depth, e.g. for COLMAP's poses; the depth's estimate is printed either way). "

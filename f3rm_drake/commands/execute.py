@@ -1,12 +1,11 @@
-"""Executes ranked grasps (a grasps JSON from `f3rm-drake grasp`) in a scan's scene."""
+"""``f3rm-drake execute``: plan and execute ranked grasp / place poses (a grasps JSON from ``f3rm-drake grasp``)
+on the simulated Panda in a scan's scene and judge the outcome."""
 
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
-
-HELP = "plan and execute ranked grasp / place poses on the simulated Panda and judge the outcome"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -6,14 +6,14 @@ import argparse
 
 from f3rm_drake.commands import add_downscale_argument
 
-HELP = ("compute a teacher's dense features of a scan into <scan>/features/<teacher>/ (fp16, cached; "
-        "'sim-oracle' is PRIVILEGED simulation ground truth)")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="scan directory (from `f3rm-drake scan`)")
+    parser.add_argument("--data", required=True,
+                        help="scan directory (from `f3rm-drake scan`); the features go to "
+                             "<data>/features/<teacher>/ (fp16, reused when there)")
     parser.add_argument("--teacher", required=True,
-                        help="teacher name (see `f3rm-drake teachers`), e.g. clip-vit-l14-336, sim-oracle")
+                        help="teacher name (see `f3rm-drake teachers`), e.g. clip-vit-l14-336, or sim-oracle "
+                             "(PRIVILEGED simulation ground truth)")
     add_downscale_argument(parser)
     parser.add_argument("--checkpoint", default=None,
                         help="local weights file or directory (else $F3RM_<TEACHER>_CHECKPOINT, "

@@ -1,4 +1,5 @@
-"""``f3rm-drake grasp``: ranked 6-DOF grasp/place poses in a scene, from a task or a text query."""
+"""``f3rm-drake grasp``: ranked 6-DOF grasp/place poses X_WG in a trained scene, from a task's demos or from
+a text query (retrieving the task), and optionally a Meshcat page of them."""
 
 from __future__ import annotations
 
@@ -7,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-HELP = ("Infer ranked gripper poses X_WG in a trained scene from a task's demos (--task) or from a text "
-        "query (--query, retrieving the task from --tasks); optionally write a Meshcat page of the result.")
+#: Grasps drawn on the --html page, best first.
 NUM_SHOWN = 10
 
 
@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--query", help="free-text query, e.g. 'the blue mug'")
     parser.add_argument("--tasks", type=Path, help="task JSON or directory of tasks to retrieve from (--query)")
     parser.add_argument("--out", required=True, type=Path, help="grasps JSON to write")
-    parser.add_argument("--html", type=Path, help="Meshcat page: scene, similarity heatmap, top 10 grasps")
+    parser.add_argument("--html", type=Path, help=f"Meshcat page: scene, similarity heatmap, top {NUM_SHOWN} grasps")
     parser.add_argument("--retrieval", choices=("text", "fit"), default="text",
                         help="--query: take the task closest to the text (paper), or search the 4 closest tasks "
                              "and keep the one whose best pose fits best (~4x slower; docs/grasping.md)")

@@ -7,9 +7,6 @@ from pathlib import Path
 
 from f3rm_drake.scan_path import DEFAULT_HEIGHT, DEFAULT_VIEWS, DEFAULT_WIDTH, d415_intrinsics
 
-HELP = ("Scan a generated tabletop scene with the Panda's selfie-stick camera into a "
-        "nerfstudio-format dataset (images, depth, labels, poses, ground truth).")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="mug_handle",
@@ -25,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("ROT_DEG", "TRANS_M"),
                         help="RMS camera-pose error written to transforms.json (true poses kept in ground_truth.json)")
     parser.add_argument("--noise-seed", type=int, default=0, help="seed of the pose noise")
-    parser.add_argument("--out", required=True, type=Path, help="scan directory to create")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="scan directory to create (nerfstudio format: images, depth, labels, poses, ground truth)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     parser.add_argument("--html", type=Path, default=None,
                         help="also write Meshcat's self-contained page (scene, frustums, fused point cloud)")

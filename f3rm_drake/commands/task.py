@@ -5,9 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = ("Make a task file from demos: sample the task's query points in the gripper frame and record the "
-        "feature field (density and features) at every demo pose.")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demos", required=True, type=Path, help="demos JSON (format f3rm-drake-demos)")

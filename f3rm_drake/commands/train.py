@@ -8,9 +8,6 @@ from pathlib import Path
 
 from f3rm_drake.commands import add_downscale_argument
 
-HELP = ("Train a feature field (fusion: TSDF + distilled heads, needs depth; nerf: hash-grid NeRF "
-        "then a distilled feature field) on a scan and write a scene directory.")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=Path, help="scan directory (nerfstudio format)")
@@ -18,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="teacher whose cached features to distil (see `f3rm-drake teachers`), "
                              "or a baseline: density, rgb, intermediate")
     add_downscale_argument(parser)
-    parser.add_argument("--field", default="fusion", choices=["fusion", "nerf"], help="field kind")
+    parser.add_argument("--field", default="fusion", choices=["fusion", "nerf"],
+                        help="fusion: TSDF + distilled heads, needs depth; nerf: hash-grid NeRF then a distilled "
+                             "feature field")
     parser.add_argument("--out", required=True, type=Path, help="scene directory to write")
     parser.add_argument("--steps", type=int, default=None,
                         help="training steps (fusion: head distillation steps; nerf: RGB steps)")

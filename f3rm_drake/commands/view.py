@@ -1,4 +1,5 @@
-"""``f3rm-drake view``: a Meshcat page of a trained field (RGB, feature PCA, text similarity)."""
+"""``f3rm-drake view``: a Meshcat page of a trained field (RGB, feature PCA, text similarity) or of a scan
+(its points, cameras and the field's box, to check a real scan's world frame)."""
 
 from __future__ import annotations
 
@@ -9,19 +10,16 @@ import numpy as np
 
 from f3rm_drake.commands import add_downscale_argument
 
-HELP = ("Write a self-contained Meshcat page of a scene directory: the field's surface points coloured by "
-        "RGB, by a PCA of the features, and by similarity to a text query (teachers with text); or of a scan "
-        "(--scan): its depth points (or its point cloud file), cameras and the field's box, to check a real scan's "
-        "world frame.")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
-    what.add_argument("--scene", type=Path, help="scene directory (from `f3rm-drake train`)")
+    what.add_argument("--scene", type=Path, help="scene directory (from `f3rm-drake train`): the field's surface "
+                                                 "points coloured by RGB, by a PCA of the features and, with "
+                                                 "--query, by similarity to the text")
     what.add_argument("--scan", type=Path, help="scan directory with depth or a point cloud (ply_file_path): its "
                                                 "points, cameras and the field's box")
     parser.add_argument("--html", required=True, type=Path, help="HTML file to write")
-    parser.add_argument("--query", default=None, help="text query for a similarity heatmap")
+    parser.add_argument("--query", default=None, help="text query for a similarity heatmap (teachers with text)")
     add_downscale_argument(parser)
     parser.add_argument("--voxel", type=float, default=0.0075, help="point spacing (m)")
     parser.add_argument("--device", default="cpu", help="torch device")
