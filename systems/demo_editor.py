@@ -18,24 +18,27 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from f3rm_drake.grasping.demos import Demo, load_demos, save_demos
 from f3rm_drake.grasping.gripper import hand_display_mesh
+from f3rm_drake.systems.meshcat_view import frame_workspace, set_point_cloud
 
 SLIDERS = ("x", "y", "z", "roll", "pitch", "yaw")
 SAVE_BUTTON = "Save demo"
 
 
 class DemoEditor:
-    """Edits demos of ``task`` in the scene ``scene`` (a directory name recorded in each demo)."""
+    """Edits demos of ``task`` in the scene ``scene`` (a directory name recorded in each demo); frames
+    ``meshcat``'s camera on the workspace."""
 
     def __init__(self, meshcat: Meshcat, field, task: str, scene: str, out: str | Path,
                  start: np.ndarray | None = None, voxel: float = 0.0075) -> None:
-        from f3rm_drake.commands.view import _cloud
         from f3rm_drake.fields.visualize import batched, surface_points
 
         self.meshcat, self.task, self.scene, self.out = meshcat, task, str(scene), Path(out)
+        frame_workspace(meshcat)
         pts = surface_points(field, voxel)
         if len(pts):
             with torch.no_grad():
-                _cloud(meshcat, "scene", pts.cpu().numpy().astype(float), batched(field.color, pts).cpu().numpy(), voxel)
+                set_point_cloud(meshcat, "scene", pts.cpu().numpy().astype(float),
+                                batched(field.color, pts).cpu().numpy(), voxel)
         vertices, faces = hand_display_mesh()
         meshcat.SetTriangleMesh("hand", vertices.T, faces.T, Rgba(0.9, 0.6, 0.1, 0.8))
         start = np.eye(4) if start is None else np.asarray(start, float)

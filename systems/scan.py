@@ -30,10 +30,8 @@ from pydrake.geometry import (
     CollisionFilterDeclaration,
     GeometrySet,
     Meshcat,
-    MeshcatParams,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
-    Rgba,
     Role,
     SceneGraph,
 )
@@ -41,7 +39,6 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.solvers import Solve
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import InverseDynamicsController
@@ -50,9 +47,8 @@ from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 from pydrake.trajectories import PiecewisePolynomial
 from tqdm import tqdm
 
-from f3rm_drake.data.scan import CameraIntrinsics, ScanWriter, backproject_depth
+from f3rm_drake.data.scan import CameraIntrinsics, ScanWriter
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
-from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.scan_path import (
     DEFAULT_HEIGHT,
     DEFAULT_VIEWS,
@@ -65,6 +61,13 @@ from f3rm_drake.scan_path import (
 from f3rm_drake.scenes import SCENE_FILE
 from f3rm_drake.scenes.labels import static_scene_mask
 from f3rm_drake.systems.drake_models import make_parser
+from f3rm_drake.systems.meshcat_view import (
+    fuse_points,
+    show_scan_in_meshcat,
+    view_points,
+    workspace_meshcat,
+    write_page,
+)
 from f3rm_drake.systems.selfie_stick import (
     FINGER_GRIP_POSITION,
     SelfieStick,
@@ -259,7 +262,7 @@ def solve_view_configurations(station: ScanStation, context, X_WC_desired: np.nd
     """(N, n_panda) Panda positions putting the camera at each desired pose.
 
     Per view: camera position within 1 cm, gaze at ``look_at`` within 1 deg,
-    image roll within 30 deg of upright, joint limits, and at least
+    image roll within ``MAX_ROLL_DEG`` of upright, joint limits, and at least
     ``MIN_DISTANCE`` between the robot and the scene. Each view is seeded
     with the previous solution (smooth motion), then restarts around
     ``Q_HOME``. Raises :class:`ScanUnreachableError` naming the view.
@@ -422,53 +425,6 @@ def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
     return list(recorder.captures)
 
 
-def view_points(capture: Capture, intrinsics: CameraIntrinsics, max_points: int = 20000,
-                crop: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """About ``max_points`` coloured world points (xyz (M, 3), rgb (M, 3) uint8)
-    from one view's depth, cropped to the workspace +- 10 cm (unless not ``crop``)."""
-    stride = max(1, int(np.ceil(np.sqrt(intrinsics.width * intrinsics.height / max_points))))
-    pts, uv = backproject_depth(capture.depth, intrinsics, capture.X_WC, stride)
-    keep = np.all((pts >= WORKSPACE_MIN - 0.1) & (pts <= WORKSPACE_MAX + 0.1), axis=1) if crop else \
-        np.ones(len(pts), dtype=bool)
-    return pts[keep], capture.rgb[uv[keep, 1], uv[keep, 0]]
-
-
-def fuse_points(xyz: list[np.ndarray], rgb: list[np.ndarray], voxel: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
-    """One point cloud from per-view points, voxel-downsampled with open3d."""
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(xyz)))
-    cloud.colors = o3d.utility.Vector3dVector(np.concatenate(rgb) / 255.0)
-    cloud = cloud.voxel_down_sample(voxel)
-    return np.asarray(cloud.points), np.round(np.asarray(cloud.colors) * 255).astype(np.uint8)
-
-
-def show_scan_in_meshcat(meshcat: Meshcat, X_WC: np.ndarray, intrinsics: CameraIntrinsics,
-                         xyz: np.ndarray, rgb: np.ndarray, box: np.ndarray, frustum_depth: float = 0.06) -> None:
-    """Draws the camera frustums, the fused point cloud and the (2, 3) ``box`` (``scan/box``: the
-    workspace or the field's box, where the scene should be)."""
-    lo, hi = np.asarray(box, dtype=float)
-    corners = np.array([[(hi if c >> k & 1 else lo)[k] for k in range(3)] for c in range(8)])
-    edges = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
-    meshcat.SetLineSegments("scan/box", corners[[a for a, _ in edges]].T, corners[[b for _, b in edges]].T, 2.0,
-                            Rgba(0.1, 0.4, 0.9, 1))
-    w, h = intrinsics.width, intrinsics.height
-    corners_px = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=float)
-    corners_C = np.stack([(corners_px[:, 0] - intrinsics.cx) / intrinsics.fx,
-                          (corners_px[:, 1] - intrinsics.cy) / intrinsics.fy, np.ones(4)], axis=1) * frustum_depth
-    starts, ends = [], []
-    for X in X_WC:
-        corners = corners_C @ X[:3, :3].T + X[:3, 3]
-        for k in range(4):
-            starts += [X[:3, 3], corners[k]]
-            ends += [corners[k], corners[(k + 1) % 4]]
-    meshcat.SetLineSegments("scan/cameras", np.array(starts).T, np.array(ends).T, 2.0, Rgba(0.9, 0.2, 0.1, 1))
-    cloud = PointCloud(len(xyz), Fields(BaseField.kXYZs | BaseField.kRGBs))
-    cloud.mutable_xyzs()[:] = xyz.T
-    cloud.mutable_rgbs()[:] = rgb.T
-    meshcat.SetObject("scan/point_cloud", cloud, point_size=0.004)
-
-
 def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS, width: int = DEFAULT_WIDTH,
              height: int = DEFAULT_HEIGHT, mode: str = "kinematic", pose_noise: tuple[float, float] = (0.0, 0.0),
              seed: int = 0, html: str | Path | None = None, path: ScanPathConfig = ScanPathConfig(),
@@ -497,7 +453,7 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
         raise FileExistsError(f"{out} already exists; choose another --out or remove it")
     ground_truth = load_scene_ground_truth(scene_dir)
 
-    meshcat = Meshcat(MeshcatParams(host="localhost", port=0)) if html is not None else None
+    meshcat = workspace_meshcat() if html is not None else None
     station = build_scan_station(scene_dir, intrinsics, mode, meshcat)
     context = station.diagram.CreateDefaultContext()
     X_desired = helical_scan_poses(views, path)
@@ -510,7 +466,7 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
                              labels=capture.labels, mask=static_scene_mask(capture.labels))
             X_true.append(capture.X_WC)
             if meshcat is not None:
-                points.append(view_points(capture, intrinsics))
+                points.append(view_points(capture.rgb, capture.depth, capture.X_WC, intrinsics))
 
         capture_views(station, context, q_views, mode, write, progress)
         shutil.copytree(scene_dir, writer.staging_dir / "scene")
@@ -527,5 +483,5 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
         xyz, rgb = fuse_points([p[0] for p in points], [p[1] for p in points])
         show_scan_in_meshcat(meshcat, np.stack(X_true) @ X_CN, intrinsics, xyz, rgb,
                              np.stack([WORKSPACE_MIN, WORKSPACE_MAX]))
-        atomic_write_bytes(html, meshcat.StaticHtml().encode())
+        write_page(meshcat, html)
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import re
+import struct
 
 import cv2
 import numpy as np
@@ -12,7 +13,9 @@ import pytest
 from f3rm_drake import cli
 from f3rm_drake.data.scan import CACHE_MB_ENV, ScanDataset, backproject_depth
 from f3rm_drake.scan_path import ScanPathConfig, d415_intrinsics, helical_scan_poses, look_at
-from f3rm_drake.systems.scan import Capture, ScanUnreachableError, fuse_points, run_scan, view_points
+from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN
+from f3rm_drake.systems.meshcat_view import MESHCAT_FOV_DEG, fuse_points, view_points, workspace_camera_pose
+from f3rm_drake.systems.scan import ScanUnreachableError, run_scan
 from f3rm_drake.systems.world import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
 
 
@@ -140,9 +143,11 @@ def test_decoded_files_are_read_once_within_the_budget_and_handed_out_read_only(
         for view in (ds, registered):
             np.testing.assert_array_equal(getattr(view, name)(i), arr)
     assert len(decodes) == len(first), "a file was decoded again"
+    from f3rm_drake.fields.fusion import FusionConfig
     from f3rm_drake.fields.training import build_fusion_field, field_bounds
 
-    build_fusion_field(ds, list(range(len(ds))), "density", None, field_bounds(ds), steps=0, progress=False)
+    build_fusion_field(ds, list(range(len(ds))), "density", None, field_bounds(ds), FusionConfig(steps=0),
+                       progress=False)
     assert len(decodes) == len(first) and ds.decoded.used_bytes == 0  # let go before distillation (no reads)
 
     # a budget of frame 0's image and depth keeps just those; the rest is decoded on every read
@@ -242,16 +247,29 @@ def test_dynamic_mode_puts_the_camera_where_kinematic_mode_does(tiny_scan, tmp_p
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.3
     page = html.read_text()
     assert page[:200].lstrip().lower().startswith("<!doctype html>")
-    # Meshcat embeds its commands as base64 msgpack: the frustums and the cloud are there.
-    decoded = b"".join(base64.b64decode(c + "=" * (-len(c) % 4))
-                       for c in re.findall(r"[A-Za-z0-9+/=]{100,}", page))
-    assert b"scan/cameras" in decoded and b"scan/point_cloud" in decoded
+    # Meshcat embeds its commands as base64 msgpack data URLs: the frustums and the cloud are there, and
+    # the camera (three.js, y up) is at workspace_camera_pose, so the page opens framed on the workspace.
+    commands = b"".join(base64.b64decode(c) for c in re.findall(r"data:application/octet-binary;base64,([^\"]+)", page))
+    assert b"scan/cameras" in commands and b"scan/point_cloud" in commands
+    camera, target = workspace_camera_pose()
+    for key, point in ((b"\xa8position\xa5value\x93", camera), (b"\xaaset_target\xa5value\x93", target)):
+        at = commands.index(key, commands.index(b"/Cameras/default") if point is camera else 0) + len(key)
+        np.testing.assert_allclose(struct.unpack(">xdxdxd", commands[at:at + 27]), [point[0], point[2], -point[1]])
+
+
+def test_workspace_camera_sees_the_whole_workspace_from_in_front_of_the_table():
+    camera, target = workspace_camera_pose()
+    corners = np.array([[(WORKSPACE_MAX if c >> k & 1 else WORKSPACE_MIN)[k] for k in range(3)] for c in range(8)])
+    rays = (corners - camera) / np.linalg.norm(corners - camera, axis=1, keepdims=True)
+    axis = (target - camera) / np.linalg.norm(target - camera)
+    off_axis_deg = np.degrees(np.arccos(rays @ axis))
+    assert np.all(off_axis_deg < MESHCAT_FOV_DEG / 2) and off_axis_deg.max() > 0.6 * MESHCAT_FOV_DEG / 2
+    assert camera[0] > WORKSPACE_MAX[0] and camera[2] > WORKSPACE_MAX[2]  # in front of the table, above it
 
 
 def test_fused_point_cloud_lies_on_the_scene(tiny_scan):
     ds = ScanDataset.load(tiny_scan)
-    views = [view_points(Capture(ds.load_image(i), ds.load_depth(i), ds.load_labels(i), ds.poses[i], 0.0),
-                         ds.intrinsics) for i in range(len(ds))]
+    views = [view_points(ds.load_image(i), ds.load_depth(i), ds.poses[i], ds.intrinsics) for i in range(len(ds))]
     xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=0.01)
     assert len(xyz) > 1000 and rgb.shape == xyz.shape and rgb.dtype == np.uint8
     # Most points are on the table top (z = 0); the rest stand on it (objects).

@@ -32,11 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pydrake.geometry import Meshcat, MeshcatParams
-
-    from f3rm_drake.io import atomic_write_bytes, atomic_write_json
+    from f3rm_drake.io import atomic_write_json
     from f3rm_drake.scenes import generate_scene
     from f3rm_drake.systems.execution import TrialScene
+    from f3rm_drake.systems.meshcat_view import workspace_meshcat, write_page
     from f3rm_drake.systems.pipeline import PipelineConfig, StageTimes, build_pipeline_diagram, demo_task, scan_scene
 
     t_start = time.perf_counter()
@@ -55,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     truth = TrialScene.from_directory(test_scene)
     target = truth.target(args.task)
     query = args.query or truth.object(target)["description"]
-    meshcats = [Meshcat(MeshcatParams(host="localhost", port=0)) for _ in range(2)]
+    meshcats = [workspace_meshcat() for _ in range(2)]
     requests = [{"query": "", "task": args.task, "target": target, "meshcat": meshcats[0]},
                 {"query": query, "task": None, "target": target, "meshcat": meshcats[1]}]
     print("[demo] test scene: the pipeline Diagram (scanner -> teacher -> field learner -> grasp selector "
@@ -73,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"[demo] executing the {name} ({result.task}, {len(result.grasps)} ranked poses"
               f"{', ' + result.reason if result.reason else ''})", flush=True)
         outcome = diagram.GetOutputPort(f"outcome_{i}").Eval(context)
-        atomic_write_bytes(html, meshcats[i].StaticHtml().encode())
+        write_page(meshcats[i], html)
         rows.append({"run": name, "task": outcome.task, "retrieved_task": result.retrieved_task,
                      "query": query if i else "", "success": outcome.success,
                      "reason": outcome.reason, "executed_rank": outcome.executed_index,

@@ -37,21 +37,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def write_grasp_html(field, result, path: Path, voxel_size: float = 0.0075) -> None:
     """Scene point cloud (RGB), similarity heatmap and the top grasps as Panda hands, as static HTML."""
     import torch
-    from pydrake.geometry import Meshcat, MeshcatParams, Rgba
+    from pydrake.geometry import Rgba
     from pydrake.math import RigidTransform
 
-    from f3rm_drake.commands.view import _cloud
     from f3rm_drake.fields.visualize import heatmap_colors
     from f3rm_drake.grasping.gripper import hand_display_mesh
-    from f3rm_drake.io import atomic_write_bytes
+    from f3rm_drake.systems.meshcat_view import set_point_cloud, workspace_meshcat, write_page
 
-    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+    meshcat = workspace_meshcat()
     if result.voxels is not None and len(result.voxels):
         xyz = result.voxels.astype(float)
         with torch.no_grad():
             rgb = field.color(torch.as_tensor(result.voxels, device=field.bounds.device)).cpu().numpy()
-        _cloud(meshcat, "scene/rgb", xyz, rgb, voxel_size)
-        _cloud(meshcat, "scene/similarity", xyz, heatmap_colors(result.voxel_similarity), voxel_size)
+        set_point_cloud(meshcat, "scene/rgb", xyz, rgb, voxel_size)
+        set_point_cloud(meshcat, "scene/similarity", xyz, heatmap_colors(result.voxel_similarity), voxel_size)
         meshcat.SetProperty("scene/similarity", "visible", False)
     vertices, faces = hand_display_mesh()
     costs = [g["cost"] for g in result.grasps[:NUM_SHOWN]]
@@ -59,7 +58,7 @@ def write_grasp_html(field, result, path: Path, voxel_size: float = 0.0075) -> N
         shade = 0.0 if len(costs) < 2 else (g["cost"] - costs[0]) / (costs[-1] - costs[0] + 1e-12)
         meshcat.SetTriangleMesh(f"grasps/{i:02d}", vertices.T, faces.T, Rgba(shade, 1.0 - shade, 0.2, 0.8))
         meshcat.SetTransform(f"grasps/{i:02d}", RigidTransform(np.asarray(g["X_WG"])))
-    atomic_write_bytes(path, meshcat.StaticHtml().encode())
+    write_page(meshcat, path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from f3rm_drake.commands import add_downscale_argument
 
 
@@ -25,37 +23,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device")
 
 
-def _cloud(meshcat, path: str, xyz: np.ndarray, rgb01: np.ndarray, point_size: float) -> None:
-    from pydrake.perception import BaseField, Fields, PointCloud
-
-    cloud = PointCloud(len(xyz), Fields(BaseField.kXYZs | BaseField.kRGBs))
-    cloud.mutable_xyzs()[:] = xyz.T
-    cloud.mutable_rgbs()[:] = (np.clip(rgb01, 0, 1) * 255).astype(np.uint8).T
-    meshcat.SetObject(path, cloud, point_size=point_size)
-
-
-def _write(meshcat, html: Path) -> None:
-    from f3rm_drake.io import atomic_write_bytes
-
-    html.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(html, meshcat.StaticHtml().encode())
-
-
 def _scan_page(args: argparse.Namespace) -> int:
     """The scan's depth points (uncropped: a wrong world frame shows), or without depth its point cloud,
     cameras and field box in W."""
-    from pydrake.geometry import Meshcat, MeshcatParams
+    import numpy as np
 
     from f3rm_drake.data.scan import ScanDataset
     from f3rm_drake.fields.training import field_bounds
-    from f3rm_drake.systems.scan import Capture, fuse_points, show_scan_in_meshcat, view_points
+    from f3rm_drake.systems.meshcat_view import (
+        fuse_points,
+        show_scan_in_meshcat,
+        view_points,
+        workspace_meshcat,
+        write_page,
+    )
 
     if args.query:
         raise ValueError("--query needs --scene (a trained field), not --scan")
     ds = ScanDataset.load(args.scan, cache_mb=0, downscale=args.downscale)  # each file is read once
     if ds.has_depth:
-        views = [view_points(Capture(ds.load_image(i), ds.load_masked_depth(i), None, ds.poses[i], 0.0),
-                             ds.intrinsics, crop=False) for i in range(len(ds))]
+        views = [view_points(ds.load_image(i), ds.load_masked_depth(i), ds.poses[i], ds.intrinsics, crop=False)
+                 for i in range(len(ds))]
         xyz, rgb = fuse_points([v[0] for v in views], [v[1] for v in views], voxel=args.voxel)
         source = f"the depth of {len(ds)} views"
     elif ds.point_cloud is not None:
@@ -65,9 +53,9 @@ def _scan_page(args: argparse.Namespace) -> int:
     else:
         raise ValueError(f"scan {args.scan} has neither depth for every frame nor a point cloud (ply_file_path): "
                          "--scan shows its points")
-    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+    meshcat = workspace_meshcat()
     show_scan_in_meshcat(meshcat, ds.poses, ds.intrinsics, xyz, rgb, field_bounds(ds))
-    _write(meshcat, args.html)
+    write_page(meshcat, args.html)
     print(f"{len(xyz)} points from {source}; page written to {args.html} (scan/box: the field's box in W; "
           "the grid is the table plane z = 0)")
     return 0
@@ -88,19 +76,19 @@ def run(args: argparse.Namespace) -> int:
     pts = surface_points(field, args.voxel)
     if len(pts) == 0:
         raise ValueError(f"the field in {args.scene} has no surface points (alpha >= 0.5) inside its bounds")
-    from pydrake.geometry import Meshcat, MeshcatParams
+    from f3rm_drake.systems.meshcat_view import set_point_cloud, workspace_meshcat, write_page
 
-    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+    meshcat = workspace_meshcat()
     xyz = pts.cpu().numpy().astype(float)
-    _cloud(meshcat, "field/rgb", xyz, batched(field.color, pts).cpu().numpy(), args.voxel)
+    set_point_cloud(meshcat, "field/rgb", xyz, batched(field.color, pts).cpu().numpy(), args.voxel)
     feats = batched(field.feature, pts)
-    _cloud(meshcat, "field/feature_pca", xyz, pca_colors(feats), args.voxel)
+    set_point_cloud(meshcat, "field/feature_pca", xyz, pca_colors(feats), args.voxel)
     meshcat.SetProperty("field/feature_pca", "visible", False)
     if text_encoder is not None:
         q = text_encoder([args.query])[0]
-        _cloud(meshcat, "field/similarity", xyz, heatmap_colors(similarity(feats, q)), args.voxel)
+        set_point_cloud(meshcat, "field/similarity", xyz, heatmap_colors(similarity(feats, q)), args.voxel)
         meshcat.SetProperty("field/rgb", "visible", False)
-    _write(meshcat, args.html)
+    write_page(meshcat, args.html)
     print(f"{len(xyz)} points; page written to {args.html} (toggle field/rgb, feature_pca"
           f"{', similarity' if text_encoder else ''} in the Meshcat controls)")
     return 0
