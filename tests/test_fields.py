@@ -14,10 +14,10 @@ import torch
 
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields import load_field, train_field
+from f3rm_drake.fields.components.encodings import HashEncoding, HashEncodingConfig, resolve_hash_backend
+from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, color_head_config
 from f3rm_drake.fields.distill import DistillTerm, distill
-from f3rm_drake.fields.encodings import HashEncoding, HashEncodingConfig, resolve_hash_backend
 from f3rm_drake.fields.fusion import FusionConfig, FusionField
-from f3rm_drake.fields.heads import FieldHead, HeadConfig, color_head_config
 from f3rm_drake.fields.scene import save_field
 from f3rm_drake.fields.synthetic import FeatureFunction, render_view, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import split_frames
@@ -538,7 +538,7 @@ def test_nerf_occupancy_grid_prunes_empty_space_and_fits_the_box():
 
 def test_seen_cells_are_those_an_unmasked_pixel_sees_beyond_the_near_plane():
     from f3rm_drake.data.scan import CameraIntrinsics
-    from f3rm_drake.fields.rendering import OccupancyGrid, seen_cells
+    from f3rm_drake.fields.components.rendering import OccupancyGrid, seen_cells
 
     grid = OccupancyGrid(torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]]), (40, 40, 40))  # 5 cm cells
     intr = CameraIntrinsics(100, 100, 50.0, 50.0, 50.0, 50.0)  # 90 deg field of view along +z
@@ -554,8 +554,8 @@ def test_seen_cells_are_those_an_unmasked_pixel_sees_beyond_the_near_plane():
 
 
 def test_nerf_leaves_unseen_cells_empty_and_keeps_its_near_plane(scan, features, tmp_path):
+    from f3rm_drake.fields.components.rendering import seen_cells
     from f3rm_drake.fields.nerf import NerfConfig
-    from f3rm_drake.fields.rendering import seen_cells
 
     masked, _ = _masked_copy(scan, tmp_path / "masked", features)
     ds = ScanDataset.load(masked)

@@ -20,8 +20,8 @@ import torch
 
 from f3rm_drake.bench.common import PeakMemory, print_table
 from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.fields.components.heads import frequency_feature_head
 from f3rm_drake.fields.fusion import FusionConfig
-from f3rm_drake.fields.heads import frequency_feature_head
 from f3rm_drake.fields.nerf import NerfConfig, device_config, train_nerf_field
 from f3rm_drake.fields.synthetic import FeatureFunction, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import (build_fusion_field, evaluate_field, field_bounds, pose_refinement_report,

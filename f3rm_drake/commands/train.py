@@ -44,9 +44,9 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from f3rm_drake.fields import train_field
-    from f3rm_drake.fields.encodings import resolve_hash_backend
+    from f3rm_drake.fields.components.encodings import resolve_hash_backend
+    from f3rm_drake.fields.components.heads import frequency_feature_head
     from f3rm_drake.fields.fusion import FusionConfig
-    from f3rm_drake.fields.heads import frequency_feature_head
     from f3rm_drake.fields.nerf import NerfConfig, default_config
 
     resolve_hash_backend(args.hash_backend, args.device)  # an unusable backend fails before any work

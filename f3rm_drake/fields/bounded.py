@@ -15,8 +15,8 @@ import torch
 
 from f3rm_drake.data.scan import CameraIntrinsics
 from f3rm_drake.fields.base import FeatureField
-from f3rm_drake.fields.rendering import (NEAR_PLANE, OccupancyGrid, accumulate, camera_rays, composite_weights,
-                                         image_pixels, sample_rays)
+from f3rm_drake.fields.components.rendering import (NEAR_PLANE, OccupancyGrid, accumulate, camera_rays,
+                                                    composite_weights, image_pixels, sample_rays)
 
 #: Teachers whose "feature" is read from the field itself (the paper's baselines).
 BASELINE_TEACHERS = ("density", "rgb", "intermediate")

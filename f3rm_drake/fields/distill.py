@@ -19,8 +19,9 @@ from tqdm import tqdm
 
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
-from f3rm_drake.fields.encodings import HashEncoding, interpolate
-from f3rm_drake.fields.rendering import camera_rays, composite_weights, sample_rays, weight_quantile_samples
+from f3rm_drake.fields.components.encodings import HashEncoding, interpolate
+from f3rm_drake.fields.components.rendering import (camera_rays, composite_weights, sample_rays,
+                                                    weight_quantile_samples)
 from f3rm_drake.heap import retained_heap
 from f3rm_drake.teachers.base import FeatureMaps
 

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
-from f3rm_drake.fields.heads import FieldHead, HeadConfig, color_head_config
+from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, color_head_config
 
 
 @dataclasses.dataclass

@@ -23,11 +23,11 @@ from tqdm import tqdm
 from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.fields.components.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
+from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, mlp
+from f3rm_drake.fields.components.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
 from f3rm_drake.fields.distill import (READBACK_EVERY, DistillTerm, distill, feature_rays, make_optimizer,
                                       surface_samples)
-from f3rm_drake.fields.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
-from f3rm_drake.fields.heads import FieldHead, HeadConfig, mlp
-from f3rm_drake.fields.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
 from f3rm_drake.heap import retained_heap
 from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.teachers.base import FeatureMaps

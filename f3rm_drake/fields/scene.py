@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from f3rm_drake.fields.bounded import BoundedField
-from f3rm_drake.fields.encodings import TcnnHashEncoding
+from f3rm_drake.fields.components.encodings import TcnnHashEncoding
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 
 FORMAT = "f3rm-drake-field"

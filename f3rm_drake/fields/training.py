@@ -16,10 +16,10 @@ from f3rm_drake.data.alignment import scene_points
 from f3rm_drake.data.registration import register_views, rigid_fit
 from f3rm_drake.data.scan import ScanDataset, backproject_depth
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
+from f3rm_drake.fields.components.encodings import resolve_hash_backend
+from f3rm_drake.fields.components.rendering import OccupancyGrid, image_pixels, seen_cells
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
-from f3rm_drake.fields.encodings import resolve_hash_backend
 from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
-from f3rm_drake.fields.rendering import OccupancyGrid, image_pixels, seen_cells
 from f3rm_drake.fields.scene import load_metrics
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
 from f3rm_drake.teachers.base import FeatureMaps

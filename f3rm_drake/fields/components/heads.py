@@ -6,7 +6,7 @@ import dataclasses
 
 import torch
 
-from f3rm_drake.fields.encodings import FrequencyEncoding, HashEncodingConfig, hash_encoding
+from f3rm_drake.fields.components.encodings import FrequencyEncoding, HashEncodingConfig, hash_encoding
 
 
 @dataclasses.dataclass
