@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import sys
@@ -615,26 +616,49 @@ def test_nerf_resumes_from_its_checkpoint(scan, tmp_path, monkeypatch):
         train_field(scan, "density", "nerf", out=tmp_path / "other", config=cfg, progress=False, resume=True)
 
 
-def test_field_learner_trains_once_per_scan(scan, tmp_path):
+def test_field_learner_reuses_its_fields_in_memory_and_on_disk(scan, tmp_path, monkeypatch):
     from pydrake.systems.framework import DiagramBuilder
 
+    import f3rm_drake.fields.training as training
+    from f3rm_drake.fields.scene import field_dir
     from f3rm_drake.systems.field_learner import FeatureFieldLearner
 
+    trainings, real_train = [], training.train_field
+
+    def counted(scan_dir, *args, **kwargs):
+        trainings.append(scan_dir)
+        return real_train(scan_dir, *args, **kwargs)
+
+    monkeypatch.setattr(training, "train_field", counted)
+    work = shutil.copytree(scan, tmp_path / "scan")
     cfg = FusionConfig(**{**SMALL_FUSION.__dict__, "steps": 2})
-    builder = DiagramBuilder()
-    learner = builder.AddSystem(FeatureFieldLearner("rgb", "fusion", config=cfg, evaluate=False))
-    builder.ExportInput(learner.get_input_port(0), "scan")
-    diagram = builder.Build()
-    ctx = diagram.CreateDefaultContext()
-    diagram.get_input_port(0).FixValue(ctx, str(scan))
-    lctx = learner.GetMyContextFromRoot(ctx)
+
+    def learner_on(scan_dir):
+        builder = DiagramBuilder()
+        learner = builder.AddSystem(FeatureFieldLearner("rgb", cfg))
+        builder.ExportInput(learner.get_input_port(0), "scan")
+        diagram = builder.Build()
+        ctx = diagram.CreateDefaultContext()
+        diagram.get_input_port(0).FixValue(ctx, scan_dir)
+        return diagram, ctx, learner, learner.GetMyContextFromRoot(ctx)
+
+    diagram, ctx, learner, lctx = learner_on(str(work))
     f1 = learner.get_output_port(0).Eval(lctx)
     f2 = learner.get_output_port(0).Eval(lctx)
-    assert f1 is f2 and learner.num_trainings == 1 and f1.feature_dim == 4
-    other = shutil.copytree(scan, tmp_path / "scan2")
-    diagram.get_input_port(0).FixValue(ctx, str(other))
+    assert f1 is f2 and len(trainings) == 1 and f1.feature_dim == 4
+    assert (field_dir(work, "rgb", "fusion") / "config.json").is_file()  # the function path's scene directory
+    other = tmp_path / "scan2"
+    shutil.copytree(scan, other)
+    diagram.get_input_port(0).FixValue(ctx, other)  # a Path
     f3 = learner.get_output_port(0).Eval(lctx)
-    assert f3 is not f1 and learner.num_trainings == 2
+    assert f3 is not f1 and len(trainings) == 2
+    _, _, again, actx = learner_on(work)  # a new learner (a new process) loads the field from disk
+    loaded = again.get_output_port(0).Eval(actx)
+    assert len(trainings) == 2 and all(torch.equal(v, loaded.state_dict()[k]) for k, v in f1.state_dict().items())
+    _, _, fresh, fctx = learner_on(work)
+    fresh.get_input_port(0).FixValue(fctx, 3)
+    with pytest.raises(TypeError, match="FeatureFieldLearner input port 'scan' carries str or Path, got int"):
+        fresh.get_output_port(0).Eval(fctx)
 
 
 def test_train_command_writes_a_scene(scan, tmp_path):
@@ -656,7 +680,7 @@ def test_a_nerf_trains_with_the_cpu_setting_on_a_cpu_unless_told(scan, tmp_path,
     on_cpu = effective_config("nerf")
     assert on_cpu == cpu_config(CPU_IMAGE_WIDTH) and (on_cpu.rays_per_batch, on_cpu.max_image_width) == (1024, 320)
     assert effective_config("nerf", device="cuda") == NerfConfig()  # the paper's, steps and all
-    assert effective_config("nerf", steps=7).steps == 7 and effective_config("fusion") == FusionConfig()
+    assert effective_config("fusion") == FusionConfig()
     argv = ["train", "--data", str(scan), "--teacher", "density", "--out", str(tmp_path / "x"), "--paper-setting"]
     assert main(argv) == 2 and "--paper-setting applies to --field nerf" in capsys.readouterr().err
 
@@ -664,21 +688,25 @@ def test_a_nerf_trains_with_the_cpu_setting_on_a_cpu_unless_told(scan, tmp_path,
 def test_a_cached_field_is_loaded_and_retrained_when_its_settings_change(scan, tmp_path):
     import dataclasses
 
-    from f3rm_drake.systems.pipeline import PipelineConfig, StageTimes, learn_field
+    from f3rm_drake.fields import ensure_field
+    from f3rm_drake.fields.scene import field_dir
 
     work = tmp_path / "scan"
     shutil.copytree(scan, work)
-    small = {"feature_head": SMALL_FUSION.feature_head, "color_head": SMALL_FUSION.color_head,
-             "color_rays_per_view": 256, "steps": 3}
-    config, times = PipelineConfig(teacher="density", fusion=small), StageTimes()
-    learn_field(work, config, times)
-    built = times["field"]
-    learn_field(work, config, times)  # the same settings: loaded
-    learn_field(work, dataclasses.replace(config, field_steps=3), times)  # the same in effect: loaded
-    assert times["field"] == built
-    learn_field(work, dataclasses.replace(config, fusion={**small, "steps": 4}), times)  # stale: retrained
-    assert times["field"] > built
-    assert json.loads((work / "fields" / "density_fusion" / "metrics.json").read_text())["config"]["steps"] == 4
+    config = FusionConfig(feature_head=SMALL_FUSION.feature_head, color_head=SMALL_FUSION.color_head,
+                          color_rays_per_view=256, steps=3)
+    stages = []
+    timer = lambda stage: stages.append(stage) or contextlib.nullcontext()  # noqa: E731
+    built = ensure_field(work, "density", config, timer=timer)
+    assert stages == ["field"]  # a baseline teacher: nothing to extract
+    scene = field_dir(work, "density", "fusion")
+    assert json.loads((scene / "metrics.json").read_text())["config"] == dataclasses.asdict(config)
+    loaded = ensure_field(work, "density", FusionConfig(**config.__dict__), timer=timer)  # the same settings
+    assert stages == ["field"] and loaded is not built
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in built.state_dict().items())
+    ensure_field(work, "density", dataclasses.replace(config, steps=4), timer=timer)  # stale: retrained
+    assert stages == ["field", "field"]
+    assert json.loads((scene / "metrics.json").read_text())["config"]["steps"] == 4
 
 
 def test_fusion_recovers_depth_of_a_drake_scan(tiny_scan):

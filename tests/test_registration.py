@@ -64,16 +64,17 @@ def test_a_fusion_field_on_registered_views_renders_the_truth_better(noisy_scan)
 
 
 def test_a_nerf_on_a_scan_with_depth_trains_on_its_registered_views(noisy_scan, monkeypatch):
-    import f3rm_drake.fields.nerf as nerf
+    import f3rm_drake.fields.training as training
+    from f3rm_drake.fields.nerf import cpu_config
 
-    trained_on, train_nerf_field = [], nerf.train_nerf_field
+    trained_on, train_nerf_field = [], training.train_nerf_field
 
     def recording(views, *args, **kwargs):  # the poses the nerf is given
         trained_on.append(views.poses)
         return train_nerf_field(views, *args, **kwargs)
 
-    monkeypatch.setattr(nerf, "train_nerf_field", recording)
-    cfg = nerf.cpu_config(40, steps=4, feature_steps=0, pose_refinement=True)
+    monkeypatch.setattr(training, "train_nerf_field", recording)
+    cfg = cpu_config(40, steps=4, feature_steps=0, pose_refinement=True)
     r = train_field(noisy_scan, "density", "nerf", config=cfg, progress=False).metrics["pose_refinement"]
     refined = np.stack([r["refined_X_WC"][str(i)] for i in range(len(ScanDataset.load(noisy_scan)))])
     np.testing.assert_allclose(trained_on[0], refined)  # every view registered, the held-out ones too

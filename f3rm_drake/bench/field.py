@@ -23,6 +23,7 @@ from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.components.heads import frequency_feature_head
 from f3rm_drake.fields.fusion import FusionConfig
 from f3rm_drake.fields.nerf import NerfConfig, device_config, train_nerf_field
+from f3rm_drake.fields.scene import quantize, save_field
 from f3rm_drake.fields.synthetic import FeatureFunction, synthetic_features, write_synthetic_scan
 from f3rm_drake.fields.training import (build_fusion_field, evaluate_field, field_bounds, pose_refinement_report,
                                         split_frames)
@@ -95,7 +96,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     field = train_nerf_field(dataset, train, teacher, features, bounds, cfg, args.device, progress=True,
                              on_step=on_step)
     feature_s = time.perf_counter() - clock["last"]
-    field.quantize_().eval()
+    quantize(field).eval()
     m = evaluate_field(field, dataset, held, features)
     print_table(curve, title="nerf held-out metrics during stage 1 (every 2nd pixel; train_s excludes evaluation)")
     per_frame = []
@@ -115,7 +116,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
            "reached (step, s)": reached or None, "wall_s": time.perf_counter() - t0}
     if features is not None:
         row["feat_cos_boundary"] = _boundary_cosine(field, dataset, held, features)
-    field.save(str(tmp / "scene_nerf"))
+    save_field(field, tmp / "scene_nerf")
     row["scene_mb"] = _dir_mb(tmp / "scene_nerf")
     return row
 
@@ -174,13 +175,15 @@ def main(argv: list[str]) -> int:
 
     for name, head in (("fusion (hash grid)", None), ("fusion (frequency only)", frequency_feature_head())):
         cfg = FusionConfig() if head is None else dataclasses.replace(FusionConfig(), feature_head=head)
+        if args.fusion_steps is not None:
+            cfg = dataclasses.replace(cfg, steps=args.fusion_steps)
         dataset = ScanDataset.load(scan)  # each build decodes the files itself, as from a fresh process
         with PeakMemory(args.device) as mem:
             t0 = time.perf_counter()
             field = build_fusion_field(dataset, train, features.teacher, features, bounds, cfg, args.device,
-                                       args.fusion_steps, progress=True)
+                                       progress=True)
             build = time.perf_counter() - t0
-        field.quantize_().eval()
+        quantize(field).eval()
         t0 = time.perf_counter()
         m = evaluate_field(field, dataset, held, features)
         rows.append({"field": name, "build_s": build, "peak_rss_mb": mem.peak_mb,
@@ -191,15 +194,15 @@ def main(argv: list[str]) -> int:
                      "feat_cos_boundary": _boundary_cosine(field, dataset, held, features),
                      "eval_s": time.perf_counter() - t0})
         if head is None:
-            field.save(str(tmp / "scene_fusion"))
+            save_field(field, tmp / "scene_fusion")
             rows[-1]["scene_mb"] = _dir_mb(tmp / "scene_fusion")
         print_table(rows[-1:])
 
     # -- scene size for a 768-d teacher -----------------------------------------------------------
     f768 = dataclasses.replace(features, features=np.zeros((len(dataset), 1, 1, 768), np.float16), feature_dim=768)
     small = dataclasses.replace(FusionConfig(), steps=0)
-    field = build_fusion_field(dataset, train[:2], "size-768", f768, bounds, small, "cpu", 0, progress=False)
-    field.save(str(tmp / "scene_768"))
+    field = build_fusion_field(dataset, train[:2], "size-768", f768, bounds, small, "cpu", progress=False)
+    save_field(field, tmp / "scene_768")
     size_768 = _dir_mb(tmp / "scene_768")
     print(f"scene size on disk, 768-d teacher (fusion): {size_768:.1f} MB")
 

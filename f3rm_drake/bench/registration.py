@@ -25,13 +25,14 @@ from f3rm_drake.bench.common import print_table
 from f3rm_drake.data.registration import register_views
 from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BASELINE_TEACHERS
+from f3rm_drake.fields.scene import quantize
 from f3rm_drake.fields.training import build_fusion_field, evaluate_field, field_bounds, pose_refinement_report, \
     split_frames
 
 
 def _scan(args, tmp: Path) -> Path:
-    from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.systems.scan import run_scan
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
     scene = generate_settled_scene(args.task, args.seed, out_dir=tmp / "scene")
     return run_scan(scene, tmp / "scan", views=args.views, width=args.width, height=args.height,
@@ -88,12 +89,11 @@ def main(argv: list[str]) -> int:
             if args.field == "fusion":
                 field = build_fusion_field(views, train, teacher, features, box, device=args.device, progress=False)
             else:
-                cfg = device_config(args.device, dataset.intrinsics.width, feature_steps=args.nerf_feature_steps,
-                                    pose_refinement=so3)
-                field = train_nerf_field(views, train, teacher, features, box, cfg, args.device,
-                                         steps=args.nerf_steps, progress=True)
+                cfg = device_config(args.device, dataset.intrinsics.width, steps=args.nerf_steps,
+                                    feature_steps=args.nerf_feature_steps, pose_refinement=so3)
+                field = train_nerf_field(views, train, teacher, features, box, cfg, args.device, progress=True)
             build_s = time.perf_counter() - t0
-            m = evaluate_field(field.quantize_().eval(), truth, held, features)
+            m = evaluate_field(quantize(field).eval(), truth, held, features)
             row = {"poses": name, "field_build_s": build_s, "psnr_db": m.get("psnr"),
                    "depth_med_mm": 1000 * m["depth_error_median_m"], "feat_cos": m.get("feature_cosine_mean"),
                    "feat_cos_object_mean": m.get("feature_cosine_object_mean")}

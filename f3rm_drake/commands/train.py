@@ -66,8 +66,10 @@ def run(args: argparse.Namespace) -> int:
         if args.field != "nerf":
             raise ValueError("--feature-steps applies to --field nerf; use --steps for fusion")
         config = dataclasses.replace(config, feature_steps=args.feature_steps)
-    field = train_field(args.data, args.teacher, args.field, steps=args.steps, device=args.device, out=args.out,
-                        config=config, resume=args.resume, downscale=args.downscale)
+    if args.steps is not None:
+        config = dataclasses.replace(config, steps=args.steps)
+    field = train_field(args.data, args.teacher, args.field, device=args.device, out=args.out, config=config,
+                        resume=args.resume, downscale=args.downscale)
     shown = {k: v for k, v in field.metrics.items() if k not in ("config", "heldout_frames")}
     if "pose_refinement" in shown:  # the poses themselves are in metrics.json
         shown["pose_refinement"] = {k: v for k, v in shown["pose_refinement"].items() if k != "refined_X_WC"}

@@ -60,7 +60,3 @@ class FeatureField(torch.nn.Module, abc.ABC):
         Returns the requested images: ``rgb`` (H, W, 3), ``depth`` (H, W) metres
         along the optical axis, ``feature`` (H, W, D), ``accumulation`` (H, W).
         """
-
-    @abc.abstractmethod
-    def save(self, scene_dir: str) -> None:
-        """Writes the field into a scene directory (see ``fields.scene``)."""

@@ -26,6 +26,12 @@ BASELINE_ALPHA_DELTA = 0.0075
 MIN_WEIGHT = 1e-4
 
 
+def baseline_feature_dim(teacher: str, intermediate_dim: int) -> int | None:
+    """D of a baseline teacher's feature (density: alpha; rgb: colour and alpha; intermediate: the
+    ``intermediate_dim`` hidden features), None for any other teacher."""
+    return {"density": 1, "rgb": 4, "intermediate": intermediate_dim}.get(teacher)
+
+
 class BoundedField(FeatureField):
     """A field on the world box ``bounds`` (density 0 outside) with an occupancy grid."""
 
@@ -44,7 +50,7 @@ class BoundedField(FeatureField):
         self.scan_path: str | None = None  # the scan it was trained on (recorded in the scene dir)
         # with pose refinement: frame index -> refined X_WC (in metrics.json, not in the weights)
         self.refined_poses: dict[int, np.ndarray] | None = None
-        expected = {"density": 1, "rgb": 4, "intermediate": intermediate_dim}.get(teacher)
+        expected = baseline_feature_dim(teacher, intermediate_dim)
         if expected is not None and self.feature_dim != expected:
             raise ValueError(f"baseline teacher {teacher!r} has feature_dim {expected}, not {feature_dim}")
         self.register_buffer("bounds", torch.as_tensor(bounds, dtype=torch.float32).clone())
@@ -162,27 +168,3 @@ class BoundedField(FeatureField):
             raise ValueError(f"unknown render outputs {sorted(unknown)}; choose from rgb, depth, feature, accumulation")
         u, v = image_pixels(intrinsics, device=self.bounds.device)
         return self.render_pixels(X_WC, intrinsics, u, v, outputs)
-
-    def save(self, scene_dir: str, metrics: dict | None = None) -> None:
-        """Writes the scene directory atomically (config, fp16 weights, ``metrics``)."""
-        from f3rm_drake.fields.scene import save_field
-
-        save_field(self, scene_dir, metrics=metrics)
-
-    def stored_state(self) -> dict[str, torch.Tensor]:
-        """The state dict as saved: large floating-point tensors in fp16, small ones (bounds) as is."""
-        return {k: (v.detach().half() if stored_in_fp16(v) else v.detach()).cpu().contiguous()
-                for k, v in self.state_dict().items()}
-
-    def quantize_(self) -> "BoundedField":
-        """Rounds the tensors saved in fp16 in place, so a saved scene reloads identically."""
-        with torch.no_grad():
-            for v in self.state_dict().values():
-                if stored_in_fp16(v):
-                    v.copy_(v.half().to(v.dtype))
-        return self
-
-
-def stored_in_fp16(t: torch.Tensor) -> bool:
-    """Scene directories store floating-point tensors of more than 64 values (weights, grids) in fp16."""
-    return t.is_floating_point() and t.numel() > 64

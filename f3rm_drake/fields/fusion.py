@@ -12,7 +12,7 @@ space outside every block as empty.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, color_head
 class FusionConfig:
     """Build settings of the fusion field (geometry, heads, distillation)."""
 
+    kind: ClassVar[str] = "fusion"
     voxel_size: float = 0.004
     trunc_voxels: float = 4.0
     depth_max: float = 3.0

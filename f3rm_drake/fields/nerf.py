@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import io
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from f3rm_drake.data.registration import RegistrationConfig
 from f3rm_drake.data.scan import ScanDataset
-from f3rm_drake.fields.bounded import BoundedField
+from f3rm_drake.fields.bounded import BoundedField, baseline_feature_dim
 from f3rm_drake.fields.components.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
 from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, mlp
 from f3rm_drake.fields.components.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
@@ -37,6 +37,7 @@ from f3rm_drake.teachers.base import FeatureMaps
 class NerfConfig:
     """NeRF + feature-field settings (defaults: the paper's, see ``docs/fields.md``)."""
 
+    kind: ClassVar[str] = "nerf"
     density_grid: HashEncodingConfig = dataclasses.field(
         default_factory=lambda: HashEncodingConfig(16, 2, 19, 16, 2048, init_scale=1e-4))
     geo_feature_dim: int = 15
@@ -250,22 +251,19 @@ def _checkpoint_path(out: Path) -> Path:
 @retained_heap()
 def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
                      bounds: np.ndarray, config: NerfConfig | None = None, device: str | torch.device = "cpu",
-                     steps: int | None = None, progress: bool = True, checkpoint_dir: Path | None = None,
-                     resume: bool = False, seed: int = 0,
+                     progress: bool = True, checkpoint_dir: Path | None = None, resume: bool = False, seed: int = 0,
                      on_step: Callable[[int, NerfField], None] | None = None) -> NerfField:
-    """Stage 1 (RGB NeRF, ``steps``) then stage 2 (feature distillation, ``config.feature_steps``).
+    """Stage 1 (RGB NeRF, ``config.steps``) then stage 2 (feature distillation, ``config.feature_steps``).
 
     ``on_step(step, field)`` is called after every stage-1 step (e.g. held-out metrics in a benchmark).
     """
     cfg = config or default_config(device)
-    steps = cfg.steps if steps is None else steps
     device = torch.device(device)
     torch.manual_seed(seed)
     bounds_t = nerf_box(bounds, cfg.box_margin)
     diag = float((bounds_t[1] - bounds_t[0]).norm())
     step_size = float(np.linalg.norm(np.ptp(np.asarray(bounds, dtype=float), 0))) / cfg.render_samples
-    feature_dim = features.feature_dim if features is not None else \
-        {"density": 1, "rgb": 4, "intermediate": cfg.hidden_dim}[teacher]
+    feature_dim = features.feature_dim if features is not None else baseline_feature_dim(teacher, cfg.hidden_dim)
     backend = resolve_hash_backend(cfg.hash_backend, device)
     field = NerfField(teacher, feature_dim, bounds_t, dataclasses.replace(cfg.density_grid, backend=backend),
                       cfg.geo_feature_dim, cfg.hidden_dim, step_size, cfg.occupancy_resolution,
@@ -316,7 +314,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     gen = torch.Generator().manual_seed(seed)
     if resume and "rng" in state:  # the random stream as it was: a resumed run equals an uninterrupted one
         gen.set_state(state["rng"].cpu())  # map_location moved it with the rest
-    bar = tqdm(range(start, steps), desc="nerf rgb", disable=not progress, initial=start, total=steps)
+    bar = tqdm(range(start, cfg.steps), desc="nerf rgb", disable=not progress, initial=start, total=cfg.steps)
     for step in bar:
         if step >= cfg.warmup_steps and step % cfg.occupancy_every == 0:
             field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay,
@@ -343,18 +341,18 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         opt.step()
         if pose_opt is not None:
             pose_opt.step()
-        if step % READBACK_EVERY == 0 or step == steps - 1:
+        if step % READBACK_EVERY == 0 or step == cfg.steps - 1:
             psnr = -10 * np.log10(max(float(torch.mean((rgb.detach() - target) ** 2)), 1e-10))
             bar.set_postfix(loss=f"{loss.item():.4g}", psnr=f"{psnr:.1f}", samples=len(ray_idx) // len(o))
         if on_step is not None:
             on_step(step + 1, field)
-        if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < steps:
+        if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
             buf = io.BytesIO()
             torch.save({"step": step + 1, "settings": _resumable_settings(cfg), "field": field.state_dict(),
                         "occupancy_alpha": field.occupancy_alpha, "poses": poses.state_dict(), "rng": gen.get_state(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
-    if steps > 0:
+    if cfg.steps > 0:
         field.update_occupancy(cfg.occupancy_alpha, cfg.occupancy_decay, generator=gen)
     if cfg.pose_refinement:
         with torch.no_grad():

@@ -6,9 +6,10 @@ Layout::
                    bounds, world_frame, scan (path of the scan it was trained on),
                    field (constructor arguments), weights {file, bytes, sha256}
     weights.pt     torch state dict, floating-point tensors in fp16
-    metrics.json   held-out quality (see ``fields.training``), when trained
+    metrics.json   held-out quality and the settings it was trained with (see ``fields.training``)
 
-The directory is written through ``atomic_directory``: it appears only complete.
+The directory is written through ``atomic_directory``: it appears only complete. A scan keeps the
+fields trained on it in ``<scan>/fields/<teacher>_<kind>`` (``field_dir``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import torch
 
 from f3rm_drake.fields.bounded import BoundedField
 from f3rm_drake.fields.components.encodings import TcnnHashEncoding
+from f3rm_drake.fields.fusion import FusionField
+from f3rm_drake.fields.nerf import NerfField
 from f3rm_drake.io import atomic_directory, atomic_write_json, read_json
 
 FORMAT = "f3rm-drake-field"
@@ -32,19 +35,39 @@ WEIGHTS = "weights.pt"
 METRICS = "metrics.json"
 #: Name of the world frame W (see ``f3rm_drake.frames``).
 WORLD_FRAME = "panda_link0"
+#: The field classes by their ``kind`` (config.json's).
+FIELD_CLASSES: dict[str, type[BoundedField]] = {FusionField.kind: FusionField, NerfField.kind: NerfField}
 
 
-def _field_classes() -> dict[str, type[BoundedField]]:
-    from f3rm_drake.fields.fusion import FusionField
-    from f3rm_drake.fields.nerf import NerfField
+def field_dir(scan_dir: str | os.PathLike, teacher: str, kind: str) -> Path:
+    """Where a scan keeps its field of ``teacher`` and ``kind``: ``<scan>/fields/<teacher>_<kind>``."""
+    return Path(scan_dir) / "fields" / f"{teacher}_{kind}"
 
-    return {FusionField.kind: FusionField, NerfField.kind: NerfField}
+
+def stored_in_fp16(t: torch.Tensor) -> bool:
+    """Scene directories store floating-point tensors of more than 64 values (weights, grids) in fp16."""
+    return t.is_floating_point() and t.numel() > 64
+
+
+def stored_state(field: BoundedField) -> dict[str, torch.Tensor]:
+    """The field's state dict as saved: large floating-point tensors in fp16, small ones (bounds) as is."""
+    return {k: (v.detach().half() if stored_in_fp16(v) else v.detach()).cpu().contiguous()
+            for k, v in field.state_dict().items()}
+
+
+def quantize(field: BoundedField) -> BoundedField:
+    """Rounds the tensors saved in fp16 in place, so that the field reloads from its scene identically."""
+    with torch.no_grad():
+        for v in field.state_dict().values():
+            if stored_in_fp16(v):
+                v.copy_(v.half().to(v.dtype))
+    return field
 
 
 def save_field(field: BoundedField, scene_dir: str | os.PathLike, metrics: dict | None = None) -> Path:
     """Writes ``field`` (and ``metrics``) to ``scene_dir``, replacing it atomically."""
     buf = io.BytesIO()
-    torch.save(field.stored_state(), buf)
+    torch.save(stored_state(field), buf)
     data = buf.getvalue()
     config = {
         "format": FORMAT, "version": VERSION, "kind": field.kind,
@@ -83,9 +106,9 @@ def load_field(scene_dir: str | os.PathLike, device: str | torch.device = "cpu")
     """Loads a trained field from a scene directory onto ``device`` (fp32 in memory)."""
     scene_dir = Path(scene_dir)
     cfg = read_scene_config(scene_dir)
-    classes = _field_classes()
-    if cfg.get("kind") not in classes:
-        raise ValueError(f"{scene_dir}: unknown field kind {cfg.get('kind')!r}; expected one of {sorted(classes)}")
+    if cfg.get("kind") not in FIELD_CLASSES:
+        raise ValueError(f"{scene_dir}: unknown field kind {cfg.get('kind')!r}; "
+                         f"expected one of {sorted(FIELD_CLASSES)}")
     wpath = scene_dir / cfg["weights"]["file"]
     if not wpath.is_file():
         raise FileNotFoundError(f"{scene_dir}: weights file {wpath.name} is missing")
@@ -93,7 +116,7 @@ def load_field(scene_dir: str | os.PathLike, device: str | torch.device = "cpu")
     if len(data) != cfg["weights"]["bytes"] or hashlib.sha256(data).hexdigest() != cfg["weights"]["sha256"]:
         raise ValueError(f"{wpath} does not match {CONFIG} (size {len(data)} bytes, expected "
                          f"{cfg['weights']['bytes']}): the scene directory is truncated or mixed up; retrain it")
-    field = classes[cfg["kind"]].from_config(cfg["field"])
+    field = FIELD_CLASSES[cfg["kind"]].from_config(cfg["field"])
     if torch.device(device).type != "cuda" and any(isinstance(m, TcnnHashEncoding) for m in field.modules()):
         raise ValueError(f"{scene_dir}: the field's hash grids were trained with tiny-cuda-nn, which runs on CUDA "
                          f"only; load it with device='cuda' (or retrain with hash_backend='torch' to use it on "

@@ -1,13 +1,16 @@
-"""``train_field``: scan (+ teacher features) -> trained field, held-out metrics, scene directory."""
+"""Training a field on a scan: ``train_field`` (scan + teacher features -> trained field, held-out metrics,
+scene directory) and ``ensure_field`` (the scan's field loaded from its scene directory when that records the
+same settings, else trained there)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, ContextManager
 
 import numpy as np
 import torch
@@ -15,14 +18,15 @@ import torch
 from f3rm_drake.data.alignment import scene_points
 from f3rm_drake.data.registration import register_views, rigid_fit
 from f3rm_drake.data.scan import ScanDataset, backproject_depth
-from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField
+from f3rm_drake.fields.bounded import BASELINE_TEACHERS, BoundedField, baseline_feature_dim
 from f3rm_drake.fields.components.encodings import resolve_hash_backend
 from f3rm_drake.fields.components.rendering import OccupancyGrid, image_pixels, seen_cells
 from f3rm_drake.fields.distill import DistillTerm, depth_guided_samples, distill, feature_rays, pixel_rays
 from f3rm_drake.fields.fusion import FusionConfig, FusionField, integrate_tsdf
-from f3rm_drake.fields.scene import load_metrics
+from f3rm_drake.fields.nerf import NerfConfig, default_config, train_nerf_field
+from f3rm_drake.fields.scene import CONFIG, field_dir, load_field, load_metrics, quantize, save_field
 from f3rm_drake.frames import WORKSPACE_MAX, WORKSPACE_MIN, rotation_angle_deg
-from f3rm_drake.teachers.base import FeatureMaps
+from f3rm_drake.teachers import FeatureMaps, extract_features, get_spec, load_features
 
 FIELD_KINDS = ("fusion", "nerf")
 #: Revision of each kind's training code, recorded in metrics.json; a field cached by an older revision is
@@ -123,25 +127,19 @@ def _resolve_teacher(dataset: ScanDataset, teacher: str | FeatureMaps) -> tuple[
         return teacher.teacher, teacher
     if teacher in BASELINE_TEACHERS:
         return teacher, None
-    try:
-        from f3rm_drake.teachers import load_features
-    except ImportError as e:
-        raise RuntimeError("f3rm_drake.teachers.load_features is not available; pass FeatureMaps instead") from e
     return teacher, load_features(dataset, teacher)
-
-
-def _baseline_dim(teacher: str, intermediate_dim: int) -> int:
-    return {"density": 1, "rgb": 4, "intermediate": intermediate_dim}[teacher]
 
 
 def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, features: FeatureMaps | None,
                        bounds: np.ndarray, config: FusionConfig | None = None, device: str | torch.device = "cpu",
-                       steps: int | None = None, progress: bool = True, seed: int = 0) -> FusionField:
-    """TSDF geometry from ``frames``' depth, then colour (+ features) distilled into hash-grid heads."""
+                       progress: bool = True, seed: int = 0) -> FusionField:
+    """TSDF geometry from ``frames``' depth, then colour (+ features) distilled into hash-grid heads
+    (``config.steps`` steps)."""
     cfg = config or FusionConfig()
     sdf, grid_bounds = integrate_tsdf(dataset, frames, bounds, cfg.voxel_size, cfg.trunc_voxels, cfg.depth_max,
                                       progress)
-    feature_dim = features.feature_dim if features is not None else _baseline_dim(teacher, cfg.color_head.hidden_dim)
+    feature_dim = features.feature_dim if features is not None else \
+        baseline_feature_dim(teacher, cfg.color_head.hidden_dim)
     with torch.random.fork_rng(devices=[]):  # the heads' initial weights from ``seed``; the caller's RNG untouched
         torch.default_generator.manual_seed(seed)  # the CPU one (the heads are built on the CPU)
         backend = resolve_hash_backend(cfg.hash_backend, device)
@@ -160,8 +158,8 @@ def build_fusion_field(dataset: ScanDataset, frames: list[int], teacher: str, fe
         terms.append(DistillTerm("feature", pts, f_rays.targets, field.feature))
         params += list(field.feature_head.parameters())
     dataset.decoded.clear()  # distillation reads no files: their memory goes to it
-    distill(params, terms, steps if steps is not None else cfg.steps, cfg.rays_per_batch, cfg.lr, device,
-            progress, desc="fusion heads", seed=seed)
+    distill(params, terms, cfg.steps, cfg.rays_per_batch, cfg.lr, device, progress, desc="fusion heads",
+            seed=seed)
     return field
 
 
@@ -284,21 +282,16 @@ def pose_refinement_report(dataset: ScanDataset, refined: dict[int, np.ndarray])
     return report
 
 
-def effective_config(field: str, config: Any = None, steps: int | None = None,
-                     device: str | torch.device = "cpu") -> Any:
-    """The settings a ``train_field`` call trains with: ``config`` (default: the kind's, for a nerf
-    ``nerf.default_config(device)``) with ``steps`` applied."""
-    if config is None:
-        if field == "fusion":
-            config = FusionConfig()
-        else:
-            from f3rm_drake.fields.nerf import default_config
-
-            config = default_config(device)
-    return dataclasses.replace(config, steps=steps) if steps is not None else config
+def effective_config(field: str, config: FusionConfig | NerfConfig | None = None,
+                     device: str | torch.device = "cpu") -> FusionConfig | NerfConfig:
+    """The settings a ``train_field`` call trains with: ``config``, by default the kind's (for a nerf
+    ``nerf.default_config(device)``)."""
+    if config is not None:
+        return config
+    return FusionConfig() if field == "fusion" else default_config(device)
 
 
-def trained_with(scene_dir: str | Path, config: Any, device: str | torch.device = "cpu") -> bool:
+def trained_with(scene_dir: str | Path, config: FusionConfig | NerfConfig, device: str | torch.device = "cpu") -> bool:
     """Whether the scene directory's ``metrics.json`` records exactly these settings, its kind's current
     ``TRAINING_REVISION`` and the hash grid backend the settings pick on ``device`` (a cached field trained
     otherwise is stale). A setting added after the field was trained counts as its default (new settings
@@ -324,22 +317,23 @@ def _with_defaults(recorded: dict, defaults: dict) -> dict:
     return out
 
 
-def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion", steps: int | None = None,
+def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "fusion",
                 device: str | torch.device = "cpu", out: str | Path | None = None, *,
-                config: Any = None, resume: bool = False, progress: bool = True,
+                config: FusionConfig | NerfConfig | None = None, resume: bool = False, progress: bool = True,
                 bounds: np.ndarray | None = None, evaluate: bool = True, seed: int = 0,
                 downscale: int | None = None) -> BoundedField:
     """Trains a field on a scan and (with ``out``) writes its scene directory.
 
     ``teacher``: a teacher registry name (features from ``teachers.load_features``),
     a baseline name (``density``, ``rgb``, ``intermediate``), or ``FeatureMaps``.
-    ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: a ``FusionConfig``
-    or ``NerfConfig``. ``resume`` continues a ``nerf`` run from ``out``'s checkpoint. ``downscale``: read
-    the scan at 1/N of its size (``ScanDataset.load``; default: nerfstudio's ``images_N`` choice).
-    With pose refinement (either config's ``pose_refinement``) the refined poses go to the
-    metrics. On a scan with depth every view is registered first (``data.registration``; a nerf then trains
-    on the registered poses without its own SO3xR3 refinement) and the field is evaluated at the registered
-    poses; a nerf on a scan without depth refines its training poses by SO3xR3 while it trains.
+    ``field``: ``fusion`` (needs depth) or ``nerf``. ``config``: the ``FusionConfig`` or ``NerfConfig`` it
+    trains with, steps included (default: ``effective_config``). ``resume`` continues a ``nerf`` run from
+    ``out``'s checkpoint. ``downscale``: read the scan at 1/N of its size (``ScanDataset.load``; default:
+    nerfstudio's ``images_N`` choice). With pose refinement (either config's ``pose_refinement``) the
+    refined poses go to the metrics. On a scan with depth every view is registered first
+    (``data.registration``; a nerf then trains on the registered poses without its own SO3xR3 refinement)
+    and the field is evaluated at the registered poses; a nerf on a scan without depth refines its
+    training poses by SO3xR3 while it trains.
     """
     scan_dir = Path(scan_dir)
     dataset = ScanDataset.load(scan_dir, downscale=downscale)
@@ -359,31 +353,50 @@ def train_field(scan_dir: str | Path, teacher: str | FeatureMaps, field: str = "
     views = dataset.with_poses(refined) if refined else dataset  # the poses the field is built and evaluated with
     if field == "fusion":
         result: BoundedField = build_fusion_field(views, train, teacher_name, features, box, cfg, device,
-                                                  steps, progress, seed)
+                                                  progress, seed)
     else:
-        from f3rm_drake.fields.nerf import train_nerf_field
-
         # registered poses are not refined again (the photometric refinement is for scans without depth)
         result = train_nerf_field(views, train, teacher_name, features, box,
-                                  dataclasses.replace(cfg, pose_refinement=False) if refined else cfg, device, steps,
+                                  dataclasses.replace(cfg, pose_refinement=False) if refined else cfg, device,
                                   progress, checkpoint_dir=Path(out) if out is not None else None, resume=resume,
                                   seed=seed)
     if refined:
         result.refined_poses = refined
     build_s = time.perf_counter() - t0
-    result.quantize_().eval()
+    quantize(result).eval()
     result.scan_path = str(scan_dir.resolve())
     metrics: dict[str, Any] = {"format": "f3rm-drake-field-metrics", "version": 1, "field": field,
                                "revision": TRAINING_REVISION[field],
                                "teacher": teacher_name, "train_frames": len(train), "build_seconds": build_s,
                                "downscale": dataset.downscale,
                                "device": str(device), "hash_backend": resolve_hash_backend(cfg.hash_backend, device)}
-    metrics["config"] = dataclasses.asdict(effective_config(field, config, steps, device))
+    metrics["config"] = dataclasses.asdict(cfg)
     if result.refined_poses:
         metrics["pose_refinement"] = pose_refinement_report(dataset, result.refined_poses)
     if evaluate:
         metrics.update(evaluate_field(result, views, held, features))
     if out is not None:
-        result.save(str(out), metrics=metrics)
+        save_field(result, out, metrics=metrics)
     result.metrics = metrics
     return result
+
+
+def ensure_field(scan_dir: str | Path, teacher: str, config: FusionConfig | NerfConfig,
+                 device: str | torch.device = "cpu", out: str | Path | None = None, *, progress: bool = False,
+                 evaluate: bool = False,
+                 timer: Callable[[str], ContextManager[Any]] | None = None) -> BoundedField:
+    """The scan's field of ``teacher`` trained with ``config`` (its kind: ``config.kind``), loaded from its
+    scene directory ``out`` (default ``scene.field_dir(scan_dir, teacher, config.kind)``) when that records
+    these settings (``trained_with``), else trained and written there: the teacher's features extracted
+    first (``teachers.extract_features``, for a teacher that is no field baseline), then ``train_field``.
+    ``timer(stage)``, when given, times the extraction (stage "teacher") and the training ("field")."""
+    out = Path(out) if out is not None else field_dir(scan_dir, teacher, config.kind)
+    if (out / CONFIG).is_file() and trained_with(out, config, device):
+        return load_field(out, device=device)
+    timer = timer or (lambda stage: contextlib.nullcontext())
+    if get_spec(teacher).kind != "field":
+        with timer("teacher"):
+            extract_features(scan_dir, teacher, progress=progress, device=device)
+    with timer("field"):
+        return train_field(scan_dir, teacher, config.kind, device=device, out=out, config=config,
+                           progress=progress, evaluate=evaluate)

@@ -114,7 +114,7 @@ class HashEncoding(torch.nn.Module):
         self.register_buffer("_bits", torch.arange(2, dtype=itype), persistent=False)
         self.table = torch.nn.Parameter(
             (torch.rand(offsets[-1], cfg.features_per_level) * 2 - 1) * cfg.init_scale)
-        #: When set, ``forward(x)`` returns ``replay(self, x)`` instead (see ``distill.CompactHashTraining``).
+        #: When set, ``forward(x)`` returns ``replay(self, x)`` instead (see ``fields.distill``: compact tables).
         self.replay: Callable[["HashEncoding", torch.Tensor], torch.Tensor] | None = None
 
     @property
