@@ -29,7 +29,7 @@ FEATURE_DIM = 16
 SMALL_FUSION = FusionConfig(
     feature_head=HeadConfig(HashEncodingConfig(8, 4, 15, 16, 128), num_frequencies=4, hidden_dim=64),
     color_head=HeadConfig(HashEncodingConfig(8, 2, 15, 16, 256), num_frequencies=0, hidden_dim=32, num_layers=1),
-    steps=400, rays_per_batch=256, samples_per_ray=2, color_rays_per_view=2048)  # 100 x 1024 missed object 102
+    steps=400, rays_per_batch=256, samples_per_ray=2, color_rays_per_view=2048)  # steps enough for every object
 
 
 @pytest.fixture(scope="module")
@@ -275,8 +275,7 @@ def test_scene_round_trip_is_identical(fusion_scene, scan):
 
 
 def test_fusion_training_is_reproducible_whatever_the_callers_rng(fusion_scene, scan, features):
-    # the heads' initial weights come from the seed: `make demo` twice gave two fields, and the demo task
-    # succeeded in one run and missed in the other
+    # the heads' initial weights come from the seed, whatever the state of torch's global RNG
     field, _ = fusion_scene
     torch.manual_seed(1234)
     again = train_field(scan, features, "fusion", config=SMALL_FUSION, progress=False, evaluate=False)
@@ -447,8 +446,8 @@ def test_nerf_pose_refinement_without_depth_refines_the_training_poses(scan, fea
     assert np.isfinite(m["psnr"]) and m["feature_cosine_mean"] > 0.5, m
     refined = m["pose_refinement"]["refined_X_WC"]
     assert sorted(map(int, refined)) == split_frames(len(ScanDataset.load(masked)))[0]
-    # the scan's poses are right: refinement leaves them near (20 Adam steps of noisy gradients at the old
-    # pose_lr 6e-4 moved them 5.7 mm, a random walk of ~pose_lr x sqrt(steps) per coordinate)
+    # the scan's poses are right: refinement leaves them near (Adam on noisy gradients moves each pose in a
+    # random walk of ~pose_lr x sqrt(steps) per coordinate)
     moved = m["pose_refinement"]["correction"]
     assert moved["translation_mm_mean"] < 2.0 and moved["rotation_deg_mean"] < 0.1, moved
 
@@ -717,8 +716,8 @@ def test_fusion_recovers_depth_of_a_drake_scan(tiny_scan):
 
 def test_tsdf_keeps_no_solid_voxel_that_a_view_sees_as_free_space(tiny_scan):
     """Every view updates every TSDF block: no voxel counted inside (sdf < 0) lies clearly in
-    front of the surface that some view sees through it (integrating each view into the blocks near
-    its own surface only left such voxels unobserved, hence solid: phantom walls near objects)."""
+    front of the surface that some view sees through it (a view integrated into the blocks near its
+    own surface only would leave such voxels unobserved, hence solid: phantom walls near objects)."""
     from scipy import ndimage
 
     from f3rm_drake.fields.fusion import integrate_tsdf

@@ -103,6 +103,6 @@ def test_a_cached_field_is_stale_unless_trained_with_these_settings_and_revision
     metrics["hash_backend"] = "torch"
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert trained_with(tmp_path, FusionConfig(), "cpu")
-    del metrics["revision"]  # trained before the TSDF integration was mended (training revision 1)
+    del metrics["revision"]  # no revision recorded: revision 1, older than the current one
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert not trained_with(tmp_path, FusionConfig())

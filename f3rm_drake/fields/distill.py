@@ -156,7 +156,7 @@ class DistillTerm:
 
 
 def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
-    """Adam as in nerfstudio (eps 1e-15), fused (one kernel over all tensors, ~10x faster on CPU here)."""
+    """Adam as in nerfstudio (eps 1e-15), fused (one kernel over all tensors)."""
     params = [p for p in params if p.requires_grad]
     try:
         return torch.optim.Adam(params, lr=lr, eps=1e-15, fused=bool(params))

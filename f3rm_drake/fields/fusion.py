@@ -37,12 +37,11 @@ class FusionConfig:
     surface_width: float = 0.0015
     feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
-    # Adam steps, not rays, are what small objects need: at 200 x 2048 a ball or a spoon took a big
-    # neighbour's feature (held-out object-mean cosine 0.89 on two oracle language scenes), 1000 x 256
-    # learns them all (0.96-0.98), and with today's inference both protocols gain (docs/fields.md)
+    # Adam steps of the heads' distillation: small objects need many steps more than many rays a step
+    # (docs/fields.md)
     steps: int = 1000
     rays_per_batch: int = 256
-    samples_per_ray: int = 1  # one point at the median of the ray's rendering weights (2 gave the same quality)
+    samples_per_ray: int = 1  # one point at the median of the ray's rendering weights
     color_rays_per_view: int = 4096
     lr: float = 1e-2
     depth_window: float = 0.008  # half-width (m) of the rendered window around the observed depth
@@ -77,8 +76,8 @@ def integrate_tsdf(dataset: ScanDataset, frames: list[int], bounds: np.ndarray, 
                 o3c.Tensor(np.linalg.inv(dataset.frames[i].X_WC), dtype=o3c.float64))
 
     # Every view updates every block near any view's surface: a block near one view's surface that
-    # another view sees as free space in front of its own surface must record it as free (integrating
-    # each view into its own blocks only left such voxels unobserved, hence solid: phantom walls).
+    # another view sees as free space in front of its own surface must record it as free (a view
+    # integrated into its own blocks only would leave such voxels unobserved, hence solid).
     # The depth is read twice, not held here: the dataset keeps what fits its budget (``DecodedFiles``).
     blocks = []
     for i in tqdm(frames, desc="tsdf blocks", disable=not progress, leave=False):

@@ -64,7 +64,7 @@ class NerfConfig:
     # trained on the registered poses; without depth the training poses get SO3xR3 corrections (``pose_lr``),
     # trained with the field. Each step's pose gradient is mostly noise, which Adam turns into steps of about
     # ``pose_lr``: the poses random-walk by ~pose_lr x sqrt(steps) (radians, metres), so the rate is low
-    # (at nerfstudio's 6e-4, poses 2 mm off were 10 mm off after 300 CPU steps; docs/fields.md).
+    # (docs/fields.md).
     pose_refinement: bool = False
     registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
     pose_lr: float = 1e-4
@@ -88,13 +88,13 @@ def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
         **overrides)
 
 
-#: RGB supervision width of the CPU setting (``default_config``): 28 dB and 1 cm by step 300 (docs/fields.md)
+#: RGB supervision width of the CPU setting (``default_config``; docs/fields.md).
 CPU_IMAGE_WIDTH = 320
 
 
 def default_config(device: str | torch.device = "cpu") -> NerfConfig:
     """What a nerf trains with unless told otherwise: the paper's ``NerfConfig`` on a GPU, ``cpu_config`` at
-    ``CPU_IMAGE_WIDTH`` on a CPU (the paper's setting takes about 9 s a step on a 2-core CPU)."""
+    ``CPU_IMAGE_WIDTH`` on a CPU (where the paper's setting is slow)."""
     return cpu_config(CPU_IMAGE_WIDTH) if torch.device(device).type == "cpu" else NerfConfig()
 
 

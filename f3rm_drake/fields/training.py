@@ -30,9 +30,8 @@ from f3rm_drake.teachers import FeatureMaps, extract_features, get_spec, load_fe
 
 FIELD_KINDS = ("fusion", "nerf")
 #: Revision of each kind's training code, recorded in metrics.json; a field cached by an older revision is
-#: stale. fusion 2: every view is integrated into every TSDF block (1 integrated a view into the blocks near
-#: its own surface only, so space one view saw free but another view's blocks held stayed solid).
-#: nerf 2: with pose refinement a scan with depth is registered first (1 refined such a scan by SO3xR3).
+#: stale. fusion 2: every view is integrated into every TSDF block; nerf 2: with pose refinement a scan with
+#: depth is registered before training.
 TRAINING_REVISION = {"fusion": 2, "nerf": 2}
 #: Every HOLDOUT_EVERY-th frame (0, 10, 20, ...) is held out for the metrics.
 HOLDOUT_EVERY = 10
