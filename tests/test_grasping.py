@@ -1,4 +1,4 @@
-"""Grasp/place inference on synthetic fields with known answers (issue 5)."""
+"""Grasp/place inference on synthetic fields with known answers."""
 
 from __future__ import annotations
 
@@ -141,7 +141,7 @@ def test_optimised_poses_are_kept_above_the_floor_not_rejected_below_it(handle_t
 
     free = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST, hand_floor=None))
     dt, _ = pose_error(free.grasps[0]["X_WG"], sunk @ mug_handle_grasp())
-    assert dt < 0.02 and hand_lowest_point(free.grasps[0]["X_WG"]) < WORKSPACE_MIN[2], dt  # 14 mm on a fresh venv here
+    assert dt < 0.02 and hand_lowest_point(free.grasps[0]["X_WG"]) < WORKSPACE_MIN[2], dt
     kept = infer_poses(mug_field(sunk), handle_task, InferenceConfig(**FAST))
     assert kept.grasps and kept.counts["below_floor"] == 0  # projected during optimisation, none dropped after
     assert min(hand_lowest_point(g["X_WG"]) for g in kept.grasps) >= WORKSPACE_MIN[2] - 1e-5

@@ -4,8 +4,8 @@
 
 The field is a synthetic scene of the workspace's size (mugs at random poses
 plus distractors, 384-d features) stored as a dense fp16 grid and read by
-trilinear interpolation, which costs what a fusion field's grids cost. Targets
-(issue 5): <= 3 s each on the 2-core CPU, <= 0.5 s on a GPU.
+trilinear interpolation, which costs what a fusion field's grids cost. Targets:
+<= 3 s each on the 2-core CPU, <= 0.5 s on a GPU.
 """
 
 from __future__ import annotations

@@ -81,6 +81,7 @@ def optimise(run: InferenceRun, t: torch.Tensor, R0: torch.Tensor, query_points:
     cfg = run.cfg
     t = t.clone().requires_grad_(True)
     omega = torch.zeros_like(t, requires_grad=True)
+    # Adam by hand, moments pruned with the poses: torch.optim.Adam rounds otherwise and moves poses up to 1e-4 m.
     m = [torch.zeros_like(t), torch.zeros_like(t)]
     v = [torch.zeros_like(t), torch.zeros_like(t)]
     b1, b2, eps = 0.9, 0.999, 1e-8
@@ -88,7 +89,7 @@ def optimise(run: InferenceRun, t: torch.Tensor, R0: torch.Tensor, query_points:
         t.grad = omega.grad = None
         c = evaluate(run, t, R0, omega, query_points, cost, backward=True)
         with torch.no_grad():
-            for p, mi, vi in zip((t, omega), m, v):  # Adam (Kingma & Ba), per-pose state kept on pruning
+            for p, mi, vi in zip((t, omega), m, v):
                 mi.mul_(b1).add_(p.grad, alpha=1 - b1)
                 vi.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
                 p -= cfg.lr * (mi / (1 - b1 ** step)) / ((vi / (1 - b2 ** step)).sqrt() + eps)
