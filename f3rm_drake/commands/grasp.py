@@ -63,26 +63,26 @@ def write_grasp_html(field, result, path: Path, voxel_size: float = 0.0075) -> N
 
 def run(args: argparse.Namespace) -> int:
     from f3rm_drake.fields import load_field
-    from f3rm_drake.grasping import InferenceConfig, Task, infer_language, infer_poses, load_tasks
+    from f3rm_drake.grasping import Task, infer_language, infer_poses, load_tasks, preset
 
     overrides = {"voxel_size": args.voxel_size, "seed": args.seed, "device": args.device}
     if args.steps is not None:
         overrides["steps"] = args.steps
     field = load_field(args.scene, args.device)
     if args.task is not None:
-        result = infer_poses(field, Task.load(args.task), InferenceConfig(**overrides))
+        result = infer_poses(field, Task.load(args.task), preset("paper-fewshot", **overrides))
     else:
         if args.tasks is None:
             raise ValueError("--query needs --tasks (a task file or a directory of them) to retrieve from")
-        from f3rm_drake.grasping.inference import check_query
+        from f3rm_drake.grasping.language import check_query
         from f3rm_drake.teachers import get_text_encoder
 
         check_query(args.query)  # before loading the text encoder
         tasks = load_tasks(args.tasks)
         encoder = get_text_encoder(field.teacher, device=args.device)
         result = infer_language(field, tasks, args.query, encoder,
-                                InferenceConfig.language(**overrides, retrieval=args.retrieval,
-                                                         language_focus=args.focus, relations=args.relations))
+                                preset("paper-language", **overrides, retrieval=args.retrieval,
+                                       language_focus=args.focus, relations=args.relations))
     result.save(args.out)
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in result.timings.items())
     if result.grasps:
