@@ -11,7 +11,9 @@ from typing import Callable
 from pydrake.common.value import Value
 from pydrake.systems.framework import LeafSystem
 
+from f3rm_drake.fields import FeatureField
 from f3rm_drake.grasping import GraspResult, InferenceConfig, infer_language, infer_poses
+from f3rm_drake.systems.ports import declare_input, declare_output, read
 
 
 class GraspSelector(LeafSystem):
@@ -25,20 +27,18 @@ class GraspSelector(LeafSystem):
                  text_encoder: Callable | None = None) -> None:
         super().__init__()
         self._config, self._text_encoder = config, text_encoder
-        self._field = self.DeclareAbstractInputPort("field", Value[object]())
-        self._tasks = self.DeclareAbstractInputPort("tasks", Value[object]())
+        self._field = declare_input(self, "field", FeatureField)
+        self._tasks = declare_input(self, "tasks", (list, tuple))
         self._query = self.DeclareAbstractInputPort("query", Value[str](""))
-        self.DeclareAbstractOutputPort("grasps", lambda: Value[object](), self._calc_grasps)
+        declare_output(self, "grasps", GraspResult, self._grasps)
 
-    def _calc_grasps(self, context, output) -> None:
-        field, tasks = self._field.Eval(context), list(self._tasks.Eval(context))
+    def _grasps(self, context) -> GraspResult:
+        field, tasks = read(self, self._field, context), list(read(self, self._tasks, context))
         query = self._query.Eval(context) if self._query.HasValue(context) else ""
         if query.strip():
             if self._text_encoder is None:
                 raise ValueError("GraspSelector got a text query but was built without a text_encoder")
-            result: GraspResult = infer_language(field, tasks, query, self._text_encoder, self._config)
-        else:
-            if not tasks:
-                raise ValueError("GraspSelector needs at least one task on its 'tasks' port")
-            result = infer_poses(field, tasks[0], self._config)
-        output.set_value(result)
+            return infer_language(field, tasks, query, self._text_encoder, self._config)
+        if not tasks:
+            raise ValueError("GraspSelector needs at least one task on its 'tasks' port")
+        return infer_poses(field, tasks[0], self._config)

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from f3rm_drake.data.scan import ScanDataset
+from f3rm_drake.systems.ports import declare_input, declare_output, read
 from f3rm_drake.teachers import FeatureMaps, extract_features, get_teacher
 
 
@@ -34,24 +34,18 @@ class TeacherSystem(LeafSystem):
         self._batch_size = batch_size
         self._progress = progress
         self._cache: dict[str, FeatureMaps] = {}
-        self.DeclareAbstractInputPort("scan", AbstractValue.Make(object()))
-        self.DeclareAbstractOutputPort("features", lambda: AbstractValue.Make(object()), self._calc)
+        self._scan = declare_input(self, "scan", (str, Path, ScanDataset))
+        declare_output(self, "features", FeatureMaps, self._features)
 
     @property
     def teacher(self):
         return self._teacher
 
-    def _calc(self, context, output: AbstractValue) -> None:
-        scan = self.get_input_port(0).Eval(context)
-        if isinstance(scan, (str, Path)):
-            root = str(Path(scan).resolve())
-        elif isinstance(scan, ScanDataset):
-            root = str(scan.root.resolve())
-        else:
-            raise TypeError(f"TeacherSystem input 'scan' must be a scan directory or a ScanDataset, "
-                            f"got {type(scan).__name__}")
+    def _features(self, context) -> FeatureMaps:
+        scan = read(self, self._scan, context)
+        root = str((scan.root if isinstance(scan, ScanDataset) else Path(scan)).resolve())
         if root not in self._cache:
             self._cache[root] = extract_features(scan if isinstance(scan, ScanDataset) else root,
                                                  self._teacher, batch_size=self._batch_size,
                                                  progress=self._progress)
-        output.set_value(self._cache[root])
+        return self._cache[root]
