@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from f3rm_drake.config import PipelineConfig, with_overrides
 from f3rm_drake.evaluation import harness, tables
 from f3rm_drake.evaluation.judging import judged_task
 from f3rm_drake.evaluation.protocols import fewshot_trials, language_queries, language_sessions
@@ -193,24 +195,20 @@ def test_language_table_has_the_paper_layout_and_matches_records(tmp_path):
 
 
 def test_a_sweep_with_other_settings_is_refused_where_records_were_made(tmp_path):
-    from f3rm_drake.systems.pipeline import PipelineConfig
-
     specs = fewshot_trials("density", scenes=1, tasks=("mug_lip", "mug_handle"))
     config = PipelineConfig(teacher="density")
     harness.run_sweep(specs[:1], tmp_path, config, trial_fn=fake_trial, prepare=False, progress=False)
-    floorless = PipelineConfig(teacher="density", inference={**config.inference, "hand_floor": None})
-    with pytest.raises(ValueError, match="inference.hand_floor unset .* this run has inference.hand_floor=null"):
+    floorless = with_overrides(config, ["fewshot.hand_floor=null"])
+    with pytest.raises(ValueError, match="fewshot.hand_floor=0.005, this run has fewshot.hand_floor=null"):
         harness.run_sweep(specs, tmp_path, floorless, trial_fn=fake_trial, prepare=False, progress=False)
     assert CALLS == [specs[0]["id"]]  # nothing ran
-    # the device, and the language settings a few-shot trial never reads, may differ
-    elsewhere = PipelineConfig(teacher="density", device="cuda", language={"steps": 1})
+    # the device, the language settings a few-shot trial never reads and the unused field kind's may differ
+    elsewhere = with_overrides(PipelineConfig(teacher="density", device="cuda"), ["language.steps=1", "nerf.steps=3"])
     new = harness.run_sweep(specs, tmp_path, elsewhere, trial_fn=fake_trial, prepare=False, progress=False)
     assert [r["id"] for r in new] == [specs[1]["id"]] and new[0]["hash_backend"] == "torch"
 
 
 def test_a_sweep_resumed_where_the_device_picks_other_hash_grids_is_refused(tmp_path, monkeypatch):
-    from f3rm_drake.systems.pipeline import PipelineConfig
-
     specs = fewshot_trials("density", scenes=1, tasks=("mug_lip", "mug_handle"))
     harness.run_sweep(specs[:1], tmp_path, PipelineConfig(teacher="density"), trial_fn=fake_trial, prepare=False,
                       progress=False)
@@ -220,14 +218,13 @@ def test_a_sweep_resumed_where_the_device_picks_other_hash_grids_is_refused(tmp_
     with pytest.raises(ValueError, match='with hash_backend="torch", this run has hash_backend="tcnn".*'
                                          'hash_backend=torch keeps'):
         harness.run_sweep(specs, tmp_path, gpu, trial_fn=fake_trial, prepare=False, progress=False)
-    torch_grids = PipelineConfig(teacher="density", device="cuda", fusion={**gpu.fusion, "hash_backend": "torch"})
+    torch_grids = with_overrides(gpu, ["fusion.hash_backend=torch"])
     new = harness.run_sweep(specs, tmp_path, torch_grids, trial_fn=fake_trial, prepare=False, progress=False)
     assert [r["id"] for r in new] == [specs[1]["id"]]
 
 
-def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypatch, capsys):
+def test_eval_settings_reach_the_protocols_config(tmp_path, monkeypatch, capsys):
     from f3rm_drake.cli import main
-    from f3rm_drake.systems.pipeline import PipelineConfig
 
     seen = {}
 
@@ -238,17 +235,19 @@ def test_eval_inference_overrides_reach_the_protocols_config(tmp_path, monkeypat
     monkeypatch.setattr(harness, "run_sweep", fake_sweep)
     monkeypatch.setattr(harness, "write_tables", lambda *a, **k: "")
     args = ["eval", "--teacher", "density", "--scenes", "1", "--out", str(tmp_path)]
-    assert main([*args, "--protocol", "fewshot", "--inference", "hand_floor=null", "--inference", "steps=7"]) == 0
-    assert seen["density"].inference["hand_floor"] is None and seen["density"].inference["steps"] == 7
-    assert "hand_floor" not in seen["density"].language
-    assert main([*args[:2], "sim-oracle", *args[3:], "--protocol", "language", "--inference", "retrieval=text"]) == 0
-    assert seen["sim-oracle"].language["retrieval"] == "text" and "retrieval" not in seen["sim-oracle"].inference
-    for bad, why in (("hand_flor=0.01", "KEY one of"), ("steps=1.5", "steps must be of type int"),
-                     ("steps=null", "cannot be null"), ("hand_floor", "KEY=VALUE")):
-        assert main([*args, "--protocol", "fewshot", "--inference", bad]) == 2
+    assert main([*args, "--protocol", "fewshot", "--set", "fewshot.hand_floor=null", "--set", "fewshot.steps=7"]) == 0
+    assert seen["density"].fewshot.hand_floor is None and seen["density"].fewshot.steps == 7
+    assert seen["density"].language == PipelineConfig().language
+    assert main([*args[:2], "sim-oracle", *args[3:], "--protocol", "language", "--set", "language.retrieval=text"]) == 0
+    assert seen["sim-oracle"].language.retrieval == "text" and seen["sim-oracle"].fewshot == PipelineConfig().fewshot
+    for bad, why in (("fewshot.hand_flor=0.01", "no setting 'fewshot.hand_flor'"),
+                     ("fewshot.steps=1.5", "fewshot.steps: expected an integer"),
+                     ("fewshot.steps=null", "fewshot.steps: expected an integer"), ("fewshot.steps", "KEY=VALUE")):
+        assert main([*args, "--protocol", "fewshot", "--set", bad]) == 2
         assert why in capsys.readouterr().err
-    assert main([*args, "--protocol", "fewshot", "--fusion", "steps=1000", "--fusion", "rays_per_batch=256"]) == 0
-    assert seen["density"].fusion == {**PipelineConfig().fusion, "steps": 1000, "rays_per_batch": 256}
-    for bad, why in (("feature_head={}", "KEY one of"), ("steps=many", "steps must be of type int")):
-        assert main([*args, "--protocol", "fewshot", "--fusion", bad]) == 2
+    assert main([*args, "--protocol", "fewshot", "--set", "fusion.steps=500", "--set", "fusion.rays_per_batch=128"]) == 0
+    assert seen["density"].fusion == dataclasses.replace(PipelineConfig().fusion, steps=500, rays_per_batch=128)
+    for bad, why in (("fusion.feature_head=3", "fusion.feature_head: expected a mapping"),
+                     ("fusion.steps=many", "fusion.steps: expected an integer")):
+        assert main([*args, "--protocol", "fewshot", "--set", bad]) == 2
         assert why in capsys.readouterr().err

@@ -49,7 +49,8 @@ def main(argv: list[str]) -> int:
     from f3rm_drake.evaluation.harness import load_records, run_sweep, write_tables
     from f3rm_drake.evaluation.protocols import fewshot_trials, language_sessions
     from f3rm_drake.scenes import TASK_FAMILIES
-    from f3rm_drake.systems.pipeline import STAGES, PipelineConfig
+    from f3rm_drake.config import PipelineConfig
+    from f3rm_drake.systems.pipeline import STAGES
     from f3rm_drake.teachers import get_spec
 
     out = args.out or Path(tempfile.mkdtemp(prefix="f3rm_bench_trial_"))

@@ -15,37 +15,36 @@ import argparse
 import time
 from pathlib import Path
 
-HELP = "run the whole pipeline (scan, field, demo + text grasps, execution) on a default scene"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from f3rm_drake.config import add_config_arguments
+
     parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
     parser.add_argument("--task", default="mug_handle", help="the demo task (default: %(default)s)")
     parser.add_argument("--query", default=None,
                         help="text query (default: the description of the scene's mug)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
-    parser.add_argument("--views", type=int, default=None, help="scan views (default: PipelineConfig's, 30)")
-    parser.add_argument("--width", type=int, default=None, help="scan image width (default: 640)")
-    parser.add_argument("--height", type=int, default=None, help="scan image height (default: 360)")
-    parser.add_argument("--teacher", default="sim-oracle", help="teacher (default: %(default)s)")
-    parser.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    parser.add_argument("--teacher", default=None, help="teacher (default: the config's, sim-oracle)")
+    parser.add_argument("--device", default=None, help="torch device (default: the config's, cpu)")
+    add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from f3rm_drake.config import from_arguments, save_config
     from f3rm_drake.io import atomic_write_json
-    from f3rm_drake.scenes import generate_scene
     from f3rm_drake.systems.execution import TrialScene
     from f3rm_drake.systems.meshcat_view import workspace_meshcat, write_page
-    from f3rm_drake.systems.pipeline import PipelineConfig, StageTimes, build_pipeline_diagram, demo_task, scan_scene
+    from f3rm_drake.systems.pipeline import StageTimes, build_pipeline_diagram, demo_task, scan_scene
 
     t_start = time.perf_counter()
     out: Path = args.out
-    sizes = {k: v for k, v in (("views", args.views), ("width", args.width), ("height", args.height)) if v}
-    config = PipelineConfig(teacher=args.teacher, device=args.device, progress=True, **sizes)
+    flags = {k: v for k, v in (("teacher", args.teacher), ("device", args.device)) if v}
+    config = from_arguments(args, progress=True, **flags)
+    save_config(config, out / "config.yaml")
     times = StageTimes()
     print(f"[demo] scenes: {args.task} test seed {args.seed} and its demo scene", flush=True)
-    test_scene = _scene(generate_scene, args.task, args.seed, "test", out / "scenes" / "test")
-    demo_scene = _scene(generate_scene, args.task, args.seed, "demo", out / "scenes" / "demo")
+    test_scene = _scene(args.task, args.seed, "test", out / "scenes" / "test")
+    demo_scene = _scene(args.task, args.seed, "demo", out / "scenes" / "demo")
     print("[demo] demo scene: scan, features, field, tasks from its ground-truth poses", flush=True)
     demo_scan = scan_scene(demo_scene, out / "scans" / "demo", config, times)
     names = [args.task] + [t for t in ("mug_lip", "mug_handle") if args.task in ("mug_lip", "mug_handle")
@@ -90,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scene(generate_scene, family: str, seed: int, role: str, path: Path) -> Path:
+def _scene(family: str, seed: int, role: str, path: Path) -> Path:
     """The scene at ``path`` (generated unless it is there already)."""
-    return path if (path / "scene.json").is_file() else generate_scene(family, seed=seed, role=role, out_dir=path)
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
+
+    return path if (path / "scene.json").is_file() else generate_settled_scene(family, seed=seed, role=role,
+                                                                               out_dir=path)

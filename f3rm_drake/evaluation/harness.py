@@ -15,7 +15,6 @@ recorded with ``"status": "error"`` and retried on the next run.
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import json
 import multiprocessing
 import os
@@ -26,6 +25,7 @@ from typing import Callable
 
 from tqdm import tqdm
 
+from f3rm_drake.config import FIELDS, PipelineConfig, to_dict
 from f3rm_drake.evaluation import tables
 from f3rm_drake.evaluation.judging import judged_task, object_in_bin
 from f3rm_drake.evaluation.protocols import LANGUAGE_TASKS, language_queries, scene_name
@@ -57,27 +57,31 @@ def is_done(out: Path, spec: dict) -> bool:
     return finished_record(out, spec) is not None
 
 
-#: ``PipelineConfig`` fields that do not change a trial's outcome (free to differ on resume), and the
-#: inference settings a protocol does not use. The device is compared by what it decides: the hash grid
-#: backend (``hash_backend`` in the record).
+#: ``PipelineConfig`` settings that do not change a trial's outcome (free to differ on resume). The device is
+#: compared by what it decides: the hash grid backend (``hash_backend`` in the record).
 UNCOMPARED_SETTINGS = ("device", "progress")
-UNUSED_SETTINGS = {"fewshot": "language", "language": "inference"}
+#: The inference settings a protocol does not use.
+UNUSED_SETTINGS = {"fewshot": "language", "language": "fewshot"}
 
 
 def _comparable(settings: dict, protocol: str) -> dict:
-    out = {k: v for k, v in settings.items() if k not in (*UNCOMPARED_SETTINGS, UNUSED_SETTINGS.get(protocol))}
-    if isinstance(out.get("fusion"), dict):  # compared as the backend it resolves to ("auto" is torch on a CPU)
-        out["fusion"] = {k: v for k, v in out["fusion"].items() if k != "hash_backend"}
+    unused_field = next(f for f in FIELDS if f != settings.get("field"))  # the other field kind's config
+    out = {k: v for k, v in settings.items()
+           if k not in (*UNCOMPARED_SETTINGS, UNUSED_SETTINGS.get(protocol), unused_field)}
+    for kind in FIELDS:  # compared as the backend it resolves to ("auto" is torch on a CPU)
+        if isinstance(out.get(kind), dict):
+            out[kind] = {k: v for k, v in out[kind].items() if k != "hash_backend"}
     return out
 
 
-def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
+def settings_conflict(out: Path, specs: list[dict], config: PipelineConfig | None) -> str | None:
     """Why the finished records of ``specs`` in ``out`` were made with settings other than ``config``
-    (the first difference found), or None: one table must not mix settings."""
-    if not dataclasses.is_dataclass(config):
+    (the first difference found), or None: one table must not mix settings (no ``config``: stand-in
+    trials, nothing to compare)."""
+    if config is None:
         return None
-    settings = json.loads(json.dumps(dataclasses.asdict(config)))  # tuples as lists, as read back from JSON
-    backend = _hash_backend(config)
+    settings = to_dict(config.resolved())
+    backend = {"hash_backend": config.hash_backend()}
     for spec in specs:
         record = finished_record(out, spec)
         if record is None:
@@ -85,15 +89,24 @@ def settings_conflict(out: Path, specs: list[dict], config) -> str | None:
         mine = {**_comparable(settings, spec["protocol"]), **backend}
         theirs = {**_comparable(record.get("pipeline", {}), spec["protocol"]),
                   **{k: record.get(k, "torch") for k in backend}}
-        for key in sorted(set(mine) | set(theirs)):
-            a, b = theirs.get(key, _UNSET), mine.get(key, _UNSET)
-            if a != b:
-                if isinstance(a, dict) and isinstance(b, dict):
-                    sub = next(k for k in sorted(set(a) | set(b)) if a.get(k, _UNSET) != b.get(k, _UNSET))
-                    key, a, b = f"{key}.{sub}", a.get(sub, _UNSET), b.get(sub, _UNSET)
-                return (f"{record_path(out, spec)} was made with {_setting(key, a)}, this run has "
-                        f"{_setting(key, b)}: use another --out for other settings (finished trials are "
-                        f"never redone, so one directory holds one setting)" + _BACKEND_HINT * (key == "hash_backend"))
+        key = _first_difference(theirs, mine)
+        if key is not None:
+            return (f"{record_path(out, spec)} was made with {_setting(key, theirs)}, this run has "
+                    f"{_setting(key, mine)}: use another --out for other settings (finished trials are "
+                    f"never redone, so one directory holds one setting)" + _BACKEND_HINT * (key == "hash_backend"))
+    return None
+
+
+def _first_difference(a: dict, b: dict, where: str = "") -> str | None:
+    """The first dotted key (sorted, depth first) whose value differs between ``a`` and ``b``, or None."""
+    for key in sorted(set(a) | set(b)):
+        x, y = a.get(key, _UNSET), b.get(key, _UNSET)
+        if isinstance(x, dict) and isinstance(y, dict):
+            sub = _first_difference(x, y, f"{where}{key}.")
+            if sub is not None:
+                return sub
+        elif x != y:
+            return f"{where}{key}"
     return None
 
 
@@ -102,25 +115,21 @@ _BACKEND_HINT = ("; the device picks the hash grids (tiny-cuda-nn on a GPU that 
                  "hash_backend=torch keeps PyTorch grids")
 
 
-def _hash_backend(config) -> dict:
-    """``{"hash_backend": ...}``, the backend ``config``'s fields train with (records without one had PyTorch
-    grids), or {} for a config that trains no fields. On resume on a GPU with tiny-cuda-nn, the cached fields
-    would be retrained with other grids, and one table would mix both."""
-    return {"hash_backend": config.hash_backend()} if callable(getattr(config, "hash_backend", None)) else {}
-
-
-def _setting(key: str, value) -> str:
+def _setting(key: str, settings: dict) -> str:
+    value = settings
+    for part in key.split("."):
+        value = value.get(part, _UNSET) if isinstance(value, dict) else _UNSET
     return f"{key} unset (its default)" if value is _UNSET else f"{key}={json.dumps(value)}"
 
 
 def ensure_scene(spec: dict, out: Path) -> Path:
     """The generated scene of a scene spec under ``<out>/scenes`` (made once)."""
-    from f3rm_drake.scenes import generate_scene
+    from f3rm_drake.systems.scene_settle import generate_settled_scene
 
     path = Path(out) / "scenes" / scene_name(spec)
     if not (path / "scene.json").is_file():
-        generate_scene(spec["family"], seed=spec["seed"], num_distractors=spec["num_distractors"],
-                       role=spec["role"], out_dir=path)
+        generate_settled_scene(spec["family"], seed=spec["seed"], num_distractors=spec["num_distractors"],
+                               role=spec["role"], out_dir=path)
     return path
 
 
@@ -133,10 +142,9 @@ def ensure_scan(spec: dict, out: Path, config, times):
     return scan, learn_field(scan, config, times)
 
 
-def _base_record(spec: dict, config) -> dict:
-    return {"format": RECORD_FORMAT, "version": RECORD_VERSION, "status": "done", **spec,
-            "pipeline": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else {},
-            **_hash_backend(config)}
+def _base_record(spec: dict, config: PipelineConfig | None) -> dict:
+    settings = {} if config is None else {"pipeline": to_dict(config.resolved()), "hash_backend": config.hash_backend()}
+    return {"format": RECORD_FORMAT, "version": RECORD_VERSION, "status": "done", **spec, **settings}
 
 
 def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
