@@ -18,13 +18,14 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from pydrake.geometry import Meshcat, MeshcatParams
+from pydrake.geometry import Meshcat
 from pydrake.math import RigidTransform, RotationMatrix
 
 from f3rm_drake.evaluation.judging import PLACE_TASKS, grasp_reason, held_objects, peg_inside, place_reason
 from f3rm_drake.io import atomic_write_bytes
 from f3rm_drake.systems.config import ExecutionConfig
 from f3rm_drake.systems.contacts import contacts_between, finger_contacts, touched_parts
+from f3rm_drake.systems.meshcat_view import workspace_meshcat
 from f3rm_drake.systems.motions import DROP_RAISES, carry, drop_poses, plan_grasp, play_grasp, reachable
 from f3rm_drake.systems.planning import lifted
 from f3rm_drake.systems.station import SimulatedScene, TrialScene
@@ -220,7 +221,7 @@ def execute_grasp(scene: str | Path | TrialScene, grasps: Sequence, task: str,
     first being the one the place poses assume) and must end up on the rack. ``html``: write the
     Meshcat recording of the trial there (a self-contained page)."""
     if html is not None and meshcat is None:
-        meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
+        meshcat = workspace_meshcat()
     scene = scene if isinstance(scene, TrialScene) else TrialScene.from_directory(scene)
     target = target or scene.target(task)
     trial = Trial(scene, config, meshcat)
