@@ -35,6 +35,7 @@ from pydrake.multibody.parsing import LoadModelDirectives, Parser, ProcessModelD
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
 
+from f3rm_drake.grasping.gripper import FINGER_OPEN
 from f3rm_drake.io import read_json
 from f3rm_drake.scenes.generate import DIRECTIVES_FILE, SCENE_FILE, SCENE_FORMAT, SCENE_VERSION
 from f3rm_drake.scenes.labels import BACKGROUND_LABEL, FIRST_OBJECT_LABEL, ROBOT_LABEL, TABLE_LABEL
@@ -65,8 +66,6 @@ ObjectAdder = Callable[[MultibodyPlant, Parser], dict[str, ModelInstanceIndex]]
 ARM_DOFS = 7
 #: Ready configuration above the table (the "home" pose): trials start there, scan IK restarts around it.
 Q_HOME = np.array([0.0, -0.6, 0.0, -2.3, 0.0, 1.7, np.pi / 4])
-#: Finger joint position (each finger, metres) when the hand is open.
-FINGER_OPEN = 0.04
 FINGER_BODIES = ("panda_leftfinger", "panda_rightfinger")
 HAND_BODIES = ("panda_hand",) + FINGER_BODIES
 #: Flat rubber-like pads on the fingertips (the URDF has only two spheres per
@@ -229,16 +228,11 @@ def add_finger_pads(plant: MultibodyPlant, panda: ModelInstanceIndex) -> None:
         plant.RegisterCollisionGeometry(body, X_FP, Box(*PAD_SIZE), f"{name}_pad", props)
 
 
-def exclude_hand_self_collisions(plant: MultibodyPlant, scene_graph, panda: ModelInstanceIndex,
-                                 context=None) -> None:
+def exclude_hand_self_collisions(plant: MultibodyPlant, scene_graph, panda: ModelInstanceIndex) -> None:
     """Filters contacts among the hand and its fingers (they touch when closed on nothing)."""
     bodies = [plant.GetBodyByName(n, panda) for n in HAND_BODIES]
-    declaration = CollisionFilterDeclaration().ExcludeWithin(
-        plant.CollectRegisteredGeometries(bodies))
-    if context is None:
-        scene_graph.collision_filter_manager().Apply(declaration)
-    else:
-        scene_graph.collision_filter_manager(context).Apply(declaration)
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeWithin(plant.CollectRegisteredGeometries(bodies)))
 
 
 def add_bin(plant: MultibodyPlant) -> ModelInstanceIndex:

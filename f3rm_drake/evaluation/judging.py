@@ -16,8 +16,6 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-#: Reasons a trial fails, in the order the pipeline can hit them.
-FAILURE_REASONS = ("no candidate", "no plan", "missed", "slipped", "wrong part", "wrong object")
 #: Part tasks: the part of the target the fingers must touch.
 TASK_PARTS = {"mug_lip": "lip", "mug_handle": "handle", "caterpillar_ear": "ear",
               "screwdriver_handle": "handle"}

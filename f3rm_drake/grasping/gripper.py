@@ -20,8 +20,8 @@ from f3rm_drake.frames import HAND_TO_GRIPPER_OFFSET
 
 #: Finger joint origin on the hand (URDF ``panda_finger_joint1``), metres along hand z.
 FINGER_JOINT_Z = 0.0584
-#: Maximum opening of one finger (URDF joint limit); both fingers open -> 8 cm.
-MAX_FINGER_OPENING = 0.04
+#: Finger joint position (each finger, metres) when the hand is open: the URDF joint limit, 8 cm between pads.
+FINGER_OPEN = 0.04
 _MESH_DIR = "franka_description/meshes/visual"
 
 
@@ -56,7 +56,7 @@ def _box(lo, hi) -> trimesh.Trimesh:
 
 
 @functools.lru_cache(maxsize=8)
-def hand_meshes(opening: float = MAX_FINGER_OPENING, use_meshes: bool = True
+def hand_meshes(opening: float = FINGER_OPEN, use_meshes: bool = True
                 ) -> tuple[trimesh.Trimesh, trimesh.Trimesh, trimesh.Trimesh]:
     """(palm, left finger, right finger) meshes in G with each finger ``opening`` m from the centre."""
     to_G = np.array([0.0, 0.0, -HAND_TO_GRIPPER_OFFSET])
@@ -80,7 +80,7 @@ def hand_meshes(opening: float = MAX_FINGER_OPENING, use_meshes: bool = True
 
 @functools.lru_cache(maxsize=8)
 def hand_collision_points(pitch: float, include_fingers: bool = True,
-                          opening: float = MAX_FINGER_OPENING, use_meshes: bool = True) -> np.ndarray:
+                          opening: float = FINGER_OPEN, use_meshes: bool = True) -> np.ndarray:
     """(M, 3) centres of the filled voxels (``pitch`` m) of the open hand, in G."""
     parts = hand_meshes(opening, use_meshes)
     parts = parts if include_fingers else parts[:1]
@@ -89,19 +89,19 @@ def hand_collision_points(pitch: float, include_fingers: bool = True,
 
 
 @functools.lru_cache(maxsize=8)
-def hand_hull_points(opening: float = MAX_FINGER_OPENING, use_meshes: bool = True) -> np.ndarray:
+def hand_hull_points(opening: float = FINGER_OPEN, use_meshes: bool = True) -> np.ndarray:
     """(V, 3) vertices of the open hand's convex hull in G (its lowest point in any pose is one of them)."""
     hull = trimesh.util.concatenate(list(hand_meshes(opening, use_meshes))).convex_hull
     return np.asarray(hull.vertices, dtype=np.float32)
 
 
-def hand_lowest_point(X_WG: np.ndarray, opening: float = MAX_FINGER_OPENING, use_meshes: bool = True) -> float:
+def hand_lowest_point(X_WG: np.ndarray, opening: float = FINGER_OPEN, use_meshes: bool = True) -> float:
     """World height (m) of the open hand's lowest point at the gripper pose ``X_WG`` (4x4)."""
     X = np.asarray(X_WG, dtype=float)
     return float(X[2, 3] + (hand_hull_points(opening, use_meshes) @ X[:3, :3].T)[:, 2].min())
 
 
-def hand_display_mesh(opening: float = MAX_FINGER_OPENING) -> tuple[np.ndarray, np.ndarray]:
+def hand_display_mesh(opening: float = FINGER_OPEN) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) in G, faces (F, 3)) of the whole hand, for visualisation."""
     mesh = trimesh.util.concatenate(list(hand_meshes(opening)))
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)

@@ -19,13 +19,10 @@ from f3rm_drake.grasping.voxels import interpolate, trilinear_corners
 
 
 class _QueryOnlyField(FeatureField):
-    """A field that answers point queries; it neither renders nor saves."""
+    """A field that answers point queries; it does not render."""
 
     def render(self, X_WC, intrinsics, outputs=("rgb", "depth", "feature")):
         raise NotImplementedError(f"{type(self).__name__} is a synthetic query-only field; it cannot render")
-
-    def save(self, scene_dir):
-        raise NotImplementedError(f"{type(self).__name__} is a synthetic query-only field; it cannot be saved")
 
 
 class BlobField(_QueryOnlyField):
