@@ -10,7 +10,7 @@ from f3rm_drake.grasping import Demo, GraspResult, InferenceConfig, load_demos, 
 from f3rm_drake.grasping.synthetic import mug_handle_grasp
 from f3rm_drake.systems.demo_editor import SLIDERS, DemoEditor
 from f3rm_drake.systems.grasp_selector import GraspSelector
-from test_grasping import DEMO_POSES, FAST, TEST_POSE, WS, mug_field
+from tests.grasping.mug_scene import DEMO_POSES, FAST, TEST_POSE, WS, mug_field
 
 
 @pytest.fixture(scope="module")

@@ -20,33 +20,8 @@ from f3rm_drake.grasping.language import split_relation
 from f3rm_drake.grasping.optimisation import evaluate, pose_cost
 from f3rm_drake.grasping.proposals import build_cache, occupied_voxels, propose
 from f3rm_drake.grasping.run import InferenceRun
-from f3rm_drake.grasping.synthetic import (
-    BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features,
-)
-
-WS = ((0.2, -0.2, 0.005), (0.6, 0.2, 0.2))
-DIM = 32
-BODY, HANDLE, OTHER = random_unit_features(3, DIM, seed=0)
-
-
-def X_z(angle: float, p) -> np.ndarray:
-    X = np.eye(4)
-    c, s = np.cos(angle), np.sin(angle)
-    X[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    X[:3, 3] = p
-    return X
-
-
-def mug_field(*X_WOs, extra=None, teacher="synthetic") -> BlobField:
-    parts = [mug_blobs(X, BODY, HANDLE) for X in X_WOs] + ([extra] if extra else [])
-    return BlobField(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
-                     np.concatenate([p[2] for p in parts]), bounds=WS, teacher=teacher)
-
-
-#: The paper's algorithm at test size: fewer optimised poses and steps (CPU time budget).
-FAST = dict(workspace=WS, max_poses=96, min_poses=48, steps=30, num_results=20)
-DEMO_POSES = (X_z(0.3, [0.35, -0.05, 0.0]), X_z(-0.5, [0.45, 0.08, 0.0]))
-
+from f3rm_drake.grasping.synthetic import BlobField, LookupTextEncoder, mug_blobs, mug_handle_grasp, random_unit_features
+from tests.grasping.mug_scene import BODY, DEMO_POSES, DIM, FAST, HANDLE, OTHER, TEST_POSE, WS, X_z, mug_field
 
 @pytest.fixture(scope="module")
 def handle_task() -> Task:
@@ -70,7 +45,6 @@ def pose_error(X, X_true) -> tuple[float, float]:
     return float(np.linalg.norm(X[:3, 3] - X_true[:3, 3])), ang
 
 
-TEST_POSE = X_z(1.2, [0.42, 0.0, 0.0])
 DISTRACTOR = (np.array([[0.28, 0.14, 0.02], [0.29, 0.14, 0.035], [0.28, 0.15, 0.05]]), np.full(3, 0.008),
               np.tile(OTHER, (3, 1)))
 
