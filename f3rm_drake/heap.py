@@ -6,7 +6,7 @@ process's CPU time in a CPU nerf training went to the kernel. Inside ``retained_
 the heap and stay there (``M_MMAP_MAX`` 0, ``M_TRIM_THRESHOLD`` 2 GiB); on leaving it glibc's defaults are
 back and ``malloc_trim`` gives the free memory to the OS. The price is a higher peak while inside (the
 heap fragments: +6 to +14 % in a nerf benchmark); ``F3RM_DRAKE_RETAIN_HEAP=0`` in the environment turns it off.
-Measured in ``docs/fields.md``.
+Measured in ``docs/notes/2026-12-18-retained-heap.md``.
 """
 
 from __future__ import annotations

@@ -59,7 +59,7 @@ class PlanningConfig:
     speed: float = 0.5
     approach_speed: float = 0.15
     #: ... while the hand carries what it lifted (to the bin, to the rack), slower so that it stays in
-    #: the hand (docs/evaluation.md).
+    #: the hand (docs/notes/2026-12-17-mended-fields-slower-carry.md).
     carry_speed: float = 0.25
     #: A motion that starts in (or too near) contact, where the last one left the hand (an object that
     #: slipped against the fingers, one left on the bin's rim), first lifts the gripper straight up by the

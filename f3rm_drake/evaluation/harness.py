@@ -245,7 +245,7 @@ def _init_worker(threads: int) -> None:
     import torch
 
     # two workers of two torch threads each on two cores made language inference 9x slower
-    # (105 s against 12 s per query; docs/evaluation.md)
+    # (105 s against 12 s per query; docs/notes/2026-12-17-worker-threads-fit-retrieval.md)
     torch.set_num_threads(threads)
 
 

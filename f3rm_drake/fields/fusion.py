@@ -38,7 +38,7 @@ class FusionConfig:
     feature_head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
     color_head: HeadConfig = dataclasses.field(default_factory=color_head_config)
     # Adam steps of the heads' distillation: small objects need many steps more than many rays a step
-    # (docs/fields.md)
+    # (docs/notes/2026-12-16-sharper-fusion-fields.md)
     steps: int = 1000
     rays_per_batch: int = 256
     samples_per_ray: int = 1  # one point at the median of the ray's rendering weights

@@ -64,7 +64,7 @@ class NerfConfig:
     # trained on the registered poses; without depth the training poses get SO3xR3 corrections (``pose_lr``),
     # trained with the field. Each step's pose gradient is mostly noise, which Adam turns into steps of about
     # ``pose_lr``: the poses random-walk by ~pose_lr x sqrt(steps) (radians, metres), so the rate is low
-    # (docs/fields.md).
+    # (docs/notes/2026-12-18-nerf-pose-rate.md).
     pose_refinement: bool = False
     registration: RegistrationConfig = dataclasses.field(default_factory=RegistrationConfig)
     pose_lr: float = 1e-4
@@ -88,7 +88,7 @@ def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
         **overrides)
 
 
-#: RGB supervision width of the CPU setting (``default_config``; docs/fields.md).
+#: RGB supervision width of the CPU setting (``default_config``; docs/notes/2026-12-18-nerf-cpu-default-config.md).
 CPU_IMAGE_WIDTH = 320
 
 

@@ -169,7 +169,7 @@ def _cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def evaluate_field(field: BoundedField, dataset: ScanDataset, frames: list[int], features: FeatureMaps | None,
                    max_width: int = 160) -> dict[str, Any]:
-    """Held-out quality: RGB PSNR, depth error, feature cosine (see ``docs/fields.md``).
+    """Held-out quality: RGB PSNR, depth error, feature cosine (see ``docs/fields.md#held-out-metrics``).
 
     RGB and depth are rendered at every ``stride``-th pixel (``stride = W // max_width``);
     with depth, PSNR counts pixels whose true surface is inside the field's box

@@ -4,7 +4,7 @@ Public API: :class:`Demo` (+ ``load_demos``, ``save_demos``,
 ``make_demos_from_ground_truth``), :class:`Task` (+ ``make_task``,
 ``load_tasks``), :class:`InferenceConfig` (+ ``preset``, ``PRESETS``),
 :func:`infer_poses`, :func:`infer_language`, :class:`GraspResult`,
-``collision_free_mask``, ``retrieve_task``. Formats: ``docs/grasping.md``.
+``collision_free_mask``, ``retrieve_task``. Formats: ``docs/formats.md``.
 """
 
 from f3rm_drake.grasping.collision import collision_free_mask

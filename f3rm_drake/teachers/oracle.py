@@ -56,7 +56,7 @@ class MiniLMTextEncoder:
 
 
 def label_descriptions(ground_truth: dict | None, where: str = "scan") -> dict[int, str]:
-    """Label id -> description from a ground-truth dict (its ``labels`` table, docs/scenes.md)."""
+    """Label id -> description from a ground-truth dict (its ``labels`` table, docs/formats.md)."""
     if not ground_truth or not ground_truth.get("labels"):
         raise ValueError(f"teacher 'sim-oracle' needs {where}/ground_truth.json with a 'labels' table "
                          "(simulated scans from `f3rm-drake scan` have one; real scans cannot use the oracle)")
