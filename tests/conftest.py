@@ -26,7 +26,7 @@ def _seed_everything():
 
 @pytest.fixture(scope="session")
 def tiny_scan(tmp_path_factory) -> Path:
-    """Kinematic scan, 12 views at 160x90, of ``generate_scene("mug_handle", seed=0)``
+    """Kinematic scan, 12 views at 160x90, of ``generate_settled_scene("mug_handle", seed=0)``
     (docs/formats.md#scan-directory); the scene is in ``tiny_scan / "scene"``."""
     from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.systems.scan import run_scan
