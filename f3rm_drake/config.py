@@ -55,6 +55,10 @@ class PipelineConfig:
         for name in ("views", "width", "height"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for mode in MODES:  # one device for every stage: the pipeline's
+            if getattr(self, mode).device is not None:
+                raise ValueError(f"{mode}.device: the pipeline's device setting applies to inference too "
+                                 f"(set device={getattr(self, mode).device}, not {mode}.device)")
 
     def resolved(self) -> "PipelineConfig":
         """The same settings with every default that depends on another setting filled in (the nerf's)."""

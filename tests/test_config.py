@@ -57,6 +57,7 @@ def test_overrides_are_checked_against_the_settings_types():
                      ("field=voxels", "field must be one of"),
                      ("language=3", "language: expected a mapping"),
                      ("views.x=3", "views is not a group"),
+                     ("language.device=cuda", "the pipeline's device setting applies to inference too"),
                      ("fusion.stepz=3", "no setting 'fusion.stepz'; fusion has voxel_size"),
                      ("steps", "expected KEY=VALUE")):
         with pytest.raises(ValueError, match=why):
