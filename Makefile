@@ -9,7 +9,7 @@ export F3RM_DRAKE_MODELS
 # Run apt-get as root, or through sudo for other users.
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: env system-deps test demo bench gpu-wheels clean
+.PHONY: env system-deps test test-fast demo bench gpu-wheels clean
 
 env: $(VENV)/.installed
 
@@ -30,6 +30,10 @@ system-deps:
 
 test: env
 	$(PY) -m pytest -q
+
+# The tests under 15 s each (pytest's "slow" marker leaves out the rest).
+test-fast: env
+	$(PY) -m pytest -q -m "not slow"
 
 demo: env
 	$(VENV)/bin/f3rm-drake demo --out runs/demo

@@ -11,7 +11,10 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 
+
+@pytest.mark.slow
 def test_render_then_optimiser_and_grasping_import_in_one_process(tmp_path):
     script = textwrap.dedent(f"""
         from f3rm_drake.systems.scene_settle import generate_settled_scene

@@ -430,6 +430,7 @@ def test_a_large_scan_reads_as_nerfstudio_picks_its_images_n_folder(tiny_scan, t
     assert ScanDataset.load(s, downscale=1).downscale == 1
 
 
+@pytest.mark.slow
 def test_a_field_trained_downscaled_renders_the_full_size_views(tiny_scan, tmp_path, capsys):
     from f3rm_drake.cli import main
     from f3rm_drake.fields.scene import load_field

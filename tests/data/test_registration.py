@@ -49,6 +49,7 @@ def test_registration_leaves_correct_poses_where_they_are(tiny_scan):
     assert moved["rotation_deg_mean"] < 0.1 and moved["translation_mm_mean"] < 1.0, moved
 
 
+@pytest.mark.slow
 def test_a_fusion_field_on_registered_views_renders_the_truth_better(noisy_scan):
     ds = ScanDataset.load(noisy_scan)
     truth = ds.with_poses(dict(enumerate(np.asarray(ds.ground_truth["cameras"]["true_X_WC"]))))
@@ -63,6 +64,7 @@ def test_a_fusion_field_on_registered_views_renders_the_truth_better(noisy_scan)
     assert psnr[True] > psnr[False] + 1.0, psnr  # at the true held-out poses
 
 
+@pytest.mark.slow
 def test_a_nerf_on_a_scan_with_depth_trains_on_its_registered_views(noisy_scan, monkeypatch):
     import f3rm_drake.fields.training as training
     from f3rm_drake.fields.nerf import cpu_config

@@ -79,6 +79,7 @@ def test_errors_are_recorded_and_retried(tmp_path):
     assert CALLS == [specs[0]["id"]]
 
 
+@pytest.mark.slow
 def test_parallel_workers_write_every_record(tmp_path):
     specs = fewshot_trials("rgb", scenes=2, tasks=("mug_lip", "mug_handle"))
     new = harness.run_sweep(specs, tmp_path, None, workers=2, trial_fn=fake_trial, prepare=False,

@@ -50,6 +50,7 @@ def fusion_scene(scan, features, tmp_path_factory):
     return field, out
 
 
+@pytest.mark.slow
 def test_fusion_recovers_depth_colour_and_features(fusion_scene):
     field, out = fusion_scene
     m = json.loads((out / "metrics.json").read_text())
@@ -125,6 +126,7 @@ def test_scene_round_trip_is_identical(fusion_scene, scan):
     assert float(a["depth"].max()) > 0.2
 
 
+@pytest.mark.slow
 def test_fusion_training_is_reproducible_whatever_the_callers_rng(fusion_scene, scan, features):
     # the heads' initial weights come from the seed, whatever the state of torch's global RNG
     field, _ = fusion_scene
@@ -254,6 +256,7 @@ def _masked_copy(scan, out, features: FeatureMaps, zero_depth: bool = False):
                             features.image_size)
 
 
+@pytest.mark.slow
 def test_masked_pixels_supervise_nothing_in_fusion(scan, features, tmp_path):
     from f3rm_drake.fields.fusion import integrate_tsdf
     from f3rm_drake.fields.training import field_bounds
@@ -275,6 +278,7 @@ def test_masked_pixels_supervise_nothing_in_fusion(scan, features, tmp_path):
     assert m["depth_error_median_m"] < 0.005 and m["psnr"] > 24.0 and m["feature_cosine_mean"] > 0.9, quality
 
 
+@pytest.mark.slow
 def test_nerf_trains_on_unmasked_pixels_only(scan, features, tmp_path):
     from f3rm_drake.fields.nerf import NerfConfig
 
@@ -346,6 +350,7 @@ TINY_NERF = dict(density_grid=HashEncodingConfig(8, 2, 14, 8, 128), hidden_dim=3
 NERF_STEPS, NERF_MIN_PSNR, NERF_MIN_GAIN = 60, 15.5, 2.0
 
 
+@pytest.mark.slow
 def test_nerf_reaches_stated_psnr_on_cpu(scan, features):
     from f3rm_drake.fields.nerf import NerfConfig
 

@@ -121,6 +121,7 @@ def test_optimised_poses_are_kept_above_the_floor_not_rejected_below_it(handle_t
     assert min(hand_lowest_point(g["X_WG"]) for g in kept.grasps) >= WORKSPACE_MIN[2] - 1e-5
 
 
+@pytest.mark.slow
 def test_proposals_in_collision_are_dropped_before_optimisation(handle_task):
     field = mug_field(TEST_POSE)
     free_fraction = {}
@@ -175,6 +176,7 @@ def test_retrieval_and_language_guided_inference(handle_task, body_task):
     assert task.name == "mug_lip"
 
 
+@pytest.mark.slow
 def test_fit_retrieval_picks_the_task_whose_demo_geometry_fits_the_named_object(handle_task, body_task):
     # A mug without its handle (a bowl), and a query embedded nearer the handle task's demo feature than
     # the lip task's: retrieval by text picks the handle task; only the lip demos fit this object.
@@ -208,6 +210,7 @@ def bowl_blobs(xy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centres[ring], radii[ring], feats[ring]
 
 
+@pytest.mark.slow
 def test_language_focus_proposes_on_the_named_object_not_on_what_the_demos_fit(handle_task):
     # A bowl (a handle-less ring) and a mug 19 cm away; the query "the bowl" is also similar to the mug's
     # handle, so both pass the paper's filter and the handle demos, which fit the mug exactly, win there.
@@ -235,6 +238,7 @@ def test_split_relation(query, parts):
     assert split_relation(query) == parts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bowl_near", [0, 1])
 def test_relational_query_grasps_the_mug_next_to_the_bowl(body_task, bowl_near):
     # Two identical mugs 26 cm apart and a bowl 11 cm from one of them: "the mug next to the bowl" must

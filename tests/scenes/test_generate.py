@@ -273,6 +273,7 @@ def test_bad_arguments_fail_clearly_and_leave_nothing(tmp_path):
         _plant_with_scene(tmp_path)
 
 
+@pytest.mark.slow
 def test_layout_leaves_out_distractors_that_do_not_fit_but_never_a_target():
     from f3rm_drake.scenes.distractors import make_box
     from f3rm_drake.scenes.generate import layout

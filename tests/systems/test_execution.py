@@ -245,6 +245,7 @@ def test_ground_truth_poses_on_a_generated_scene(generated_mug):
     assert handle.reason == "wrong part", handle
 
 
+@pytest.mark.slow
 def test_a_spoon_on_the_table_can_be_picked_by_its_handle(tmp_path):
     """The spoon's handle arches off the table, so a top-down grasp at its crest lifts the spoon
     with the fingertips above the hand floor (a flat 4 mm handle could not be picked at all)."""

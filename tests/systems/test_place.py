@@ -28,6 +28,7 @@ def ground_truth_place(rack_scene):
     return execute_grasp(rack_scene, rack_scene.task_poses("cup_on_rack"), "cup_on_rack", config=FAST)
 
 
+@pytest.mark.slow
 def test_ground_truth_place_hangs_the_cup_on_a_peg(ground_truth_place):
     outcome = ground_truth_place
     assert outcome.success, outcome
@@ -36,6 +37,7 @@ def test_ground_truth_place_hangs_the_cup_on_a_peg(ground_truth_place):
     assert outcome.held_objects == ["drying_rack_0"], outcome.held_objects
 
 
+@pytest.mark.slow
 def test_place_5cm_off_the_peg_is_a_miss(rack_scene, ground_truth_place):
     X = np.array(rack_scene.task_poses("cup_on_rack")[ground_truth_place.executed_index])
     toward_robot = -X[:2, 3] / np.linalg.norm(X[:2, 3])
