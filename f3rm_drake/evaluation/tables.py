@@ -1,4 +1,8 @@
-"""Result tables laid out like the paper's Tables 1 and 2, with its numbers beside ours."""
+"""Result tables laid out like the paper's Tables 1 and 2, with its numbers beside ours.
+
+Each of our counts reads "k/n [lo-hi %]": k successes of n trials and the Wilson 95 % interval of the
+success rate in whole percent (``count_cell``); the paper's counts are bare "k/n". The CSV holds the same
+text as the Markdown."""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import csv
 import io
 
 from f3rm_drake.evaluation.protocols import LANGUAGE_CATEGORIES
+from f3rm_drake.evaluation.statistics import wilson_interval
 from f3rm_drake.scenes import TASK_FAMILIES
 
 TASK_TITLES = {"mug_lip": "Mug lip", "mug_handle": "Mug handle", "caterpillar_ear": "Caterpillar ear",
@@ -40,13 +45,21 @@ def teacher_title(teacher: str) -> str:
     return f"{teacher} (privileged)" if teacher == "sim-oracle" else teacher
 
 
+def count_cell(successes: int, trials: int) -> str:
+    """"k/n [lo-hi %]" with the Wilson 95 % interval in whole percent; "-" without trials."""
+    if not trials:
+        return "-"
+    low, high = wilson_interval(successes, trials)
+    return f"{successes}/{trials} [{round(100 * low)}-{round(100 * high)} %]"
+
+
 def _count(records: list[dict], **match) -> tuple[int, int]:
     sel = [r for r in records if all(r.get(k) == v for k, v in match.items())]
     return sum(bool(r["success"]) for r in sel), len(sel)
 
 
 def fewshot_rows(records: list[dict], skipped: dict[str, str] | None = None) -> list[dict]:
-    """One row per teacher: per-task and total "k/n", with the paper's counts."""
+    """One row per teacher: per-task and total counts (``count_cell``), with the paper's counts."""
     rows = []
     for teacher in sorted({r["teacher"] for r in records} | set(skipped or {})):
         row = {"Teacher": teacher_title(teacher)}
@@ -55,9 +68,9 @@ def fewshot_rows(records: list[dict], skipped: dict[str, str] | None = None) -> 
         for i, task in enumerate(TASK_FAMILIES):
             k, n = _count(records, teacher=teacher, task=task)
             tot_k, tot_n = tot_k + k, tot_n + n
-            row[TASK_TITLES[task]] = f"{k}/{n}" if n else "-"
+            row[TASK_TITLES[task]] = count_cell(k, n)
             row[f"{TASK_TITLES[task]} (paper)"] = f"{paper[i]}/10" if paper else "-"
-        row["Total"] = f"{tot_k}/{tot_n}" if tot_n else "-"
+        row["Total"] = count_cell(tot_k, tot_n)
         row["Total (paper)"] = f"{sum(paper)}/50" if paper else "-"
         row["Note"] = (skipped or {}).get(teacher, "")
         rows.append(row)
@@ -69,14 +82,14 @@ def fewshot_rows(records: list[dict], skipped: dict[str, str] | None = None) -> 
 
 def language_rows(records: list[dict]) -> list[dict]:
     """Paper Table 2: one row per query category and the total; one column of
-    "k/n" per teacher, the paper's count (CLIP ViT-L/14) beside them."""
+    counts (``count_cell``) per teacher, the paper's count (CLIP ViT-L/14) beside them."""
     teachers = sorted({r["teacher"] for r in records})
     rows = []
     for cat in (*LANGUAGE_CATEGORIES, None):
         row = {"Category": CATEGORY_TITLES[cat] if cat else "Total"}
         for teacher in teachers:
             k, n = _count(records, teacher=teacher, **({"category": cat} if cat else {}))
-            row[teacher_title(teacher)] = f"{k}/{n}" if n else "-"
+            row[teacher_title(teacher)] = count_cell(k, n)
         row[PAPER_LANGUAGE_TITLE] = f"{PAPER_LANGUAGE[cat]}/10" if cat else f"{sum(PAPER_LANGUAGE.values())}/50"
         rows.append(row)
     return rows

@@ -17,6 +17,7 @@ from f3rm_drake.config import PipelineConfig, with_overrides
 from f3rm_drake.evaluation import harness, tables
 from f3rm_drake.evaluation.judging import judged_task
 from f3rm_drake.evaluation.protocols import fewshot_trials, language_queries, language_sessions
+from f3rm_drake.evaluation.statistics import wilson_interval
 
 CALLS = []
 
@@ -91,6 +92,12 @@ def test_parallel_workers_write_every_record(tmp_path):
     assert {r["torch_threads"] for r in new} == {max(1, cores // 2)}
 
 
+def _cell(k: int, n: int) -> str:
+    """Our table cell: the count with its Wilson 95 % interval in whole percent."""
+    low, high = wilson_interval(k, n)
+    return f"{k}/{n} [{round(100 * low)}-{round(100 * high)} %]"
+
+
 def test_table_counts_match_records(tmp_path):
     for teacher in ("density", "sim-oracle"):
         harness.run_sweep(fewshot_trials(teacher, scenes=3), tmp_path, None, trial_fn=fake_trial,
@@ -106,8 +113,8 @@ def test_table_counts_match_records(tmp_path):
             mine = [r for r in records if r["teacher"] == teacher and r["task"] == task]
             k = sum(r["success"] for r in mine)
             total += k
-            assert row[title] == f"{k}/{len(mine)}"
-        assert row["Total"] == f"{total}/15"
+            assert row[title] == _cell(k, len(mine))
+        assert row["Total"] == _cell(total, 15)
     assert by_teacher["density"]["Total (paper)"] == "27/50"
     assert by_teacher["sim-oracle (privileged)"]["Total (paper)"] == "-"
     assert "weights missing" in by_teacher["clip-rn50x64"]["Note"]
@@ -190,8 +197,8 @@ def test_language_table_has_the_paper_layout_and_matches_records(tmp_path):
         mine = [r for r in records if r["teacher"] == teacher]
         for row, cat in zip(rows, ("color", "material", "relational", "general", "ood")):
             sel = [r for r in mine if r["category"] == cat]
-            assert row[tables.teacher_title(teacher)] == f"{sum(r['success'] for r in sel)}/{len(sel)}"
-        assert rows[-1][tables.teacher_title(teacher)] == f"{sum(r['success'] for r in mine)}/{len(mine)}"
+            assert row[tables.teacher_title(teacher)] == _cell(sum(r["success"] for r in sel), len(sel))
+        assert rows[-1][tables.teacher_title(teacher)] == _cell(sum(r["success"] for r in mine), len(mine))
     assert "Table 2" in md and "missed" in md
 
 
