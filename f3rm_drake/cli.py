@@ -20,6 +20,7 @@ COMMANDS = {
     "grasp": ("grasp", "infer ranked grasp poses from a task or a text query"),
     "execute": ("execute", "execute ranked grasps on the simulated Panda and judge them"),
     "eval": ("evaluate", "run the few-shot or language evaluation (resumable)"),
+    "compare": ("compare", "compare two evaluations trial by trial (McNemar)"),
     "demo": ("demo", "run the whole pipeline on a default scene"),
 }
 
