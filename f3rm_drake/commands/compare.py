@@ -30,11 +30,10 @@ def _sides(dirs: list[Path], teachers: list[str]) -> list[tuple[Path, str | None
     raise ValueError("give two directories (with at most two --teacher), or one directory and two --teacher")
 
 
-def _trial_key(record: dict, protocol: str, session: str | None, with_teacher: bool) -> str:
+def _trial_key(record: dict, protocol: str, with_teacher: bool) -> str:
     """The trial's spec id (language: its session's id and query), without the teacher part unless
     ``with_teacher``."""
-    spec_id = record["id"] if protocol == "fewshot" else session
-    parts = spec_id.split("/")
+    parts = (record["id"] if protocol == "fewshot" else record["session"]).split("/")
     if not with_teacher:
         parts = [p for i, p in enumerate(parts) if i != 1]  # "<protocol>/<teacher>/..." (protocols.py)
     key = "/".join(parts)
@@ -44,14 +43,8 @@ def _trial_key(record: dict, protocol: str, session: str | None, with_teacher: b
 def paired_records(out: Path, protocol: str, teacher: str | None, with_teacher: bool) -> dict[str, dict]:
     """The finished trials of ``teacher`` (None: all) in ``out``, by trial key."""
     from f3rm_drake.evaluation.harness import load_records
-    from f3rm_drake.io import read_json
 
-    if protocol == "fewshot":
-        trials = [(r, None) for r in load_records(out, protocol)]
-    else:  # the session id pairs a query; load_records flattens the sessions without it
-        sessions = [read_json(p, "trial record") for p in sorted((Path(out) / "trials" / protocol).rglob("*.json"))]
-        trials = [(q, s["id"]) for s in sessions if s.get("status") == "done" for q in s["queries"]]
-    return {_trial_key(r, protocol, session, with_teacher): r for r, session in trials
+    return {_trial_key(r, protocol, with_teacher): r for r in load_records(out, protocol)
             if teacher is None or r["teacher"] == teacher}
 
 

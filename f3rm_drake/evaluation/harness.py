@@ -291,13 +291,14 @@ def run_sweep(specs: list[dict], out: str | Path, config, workers: int = 1, tria
 
 
 def load_records(out: str | Path, protocol: str) -> list[dict]:
-    """Finished per-trial records of a protocol (language sessions flattened to queries)."""
+    """Finished per-trial records of a protocol (language sessions flattened to queries, each with its
+    session's id as ``"session"``)."""
     records = []
     for path in sorted((Path(out) / "trials" / protocol).rglob("*.json")):
         r = read_json(path, "trial record")
         if r.get("status") != "done":
             continue
-        records += r["queries"] if protocol == "language" else [r]
+        records += [{**q, "session": r["id"]} for q in r["queries"]] if protocol == "language" else [r]
     return records
 
 
