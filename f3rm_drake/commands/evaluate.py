@@ -14,6 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="teacher name (repeat for several rows), e.g. sim-oracle, density, rgb")
     parser.add_argument("--scenes", type=int, default=10,
                         help="test scenes per task (fewshot) or language scenes (default: %(default)s)")
+    parser.add_argument("--first-seed", type=int, default=None,
+                        help="seed of the first test scene (default: the protocol's development set, few-shot 100, "
+                             "language 500); another seed set, e.g. 1000, is a second set of scenes")
     parser.add_argument("--tasks", nargs="*", default=None, help="few-shot tasks (default: all five)")
     parser.add_argument("--queries-per-scene", type=int, default=5, help="language queries per scene")
     parser.add_argument("--out", type=Path, required=True, help="evaluation directory (reused to resume)")
@@ -57,10 +60,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"[eval] skipping teacher {teacher}: {why}")
             continue
         if args.protocol == "fewshot":
-            specs += fewshot_trials(teacher, args.scenes, tuple(args.tasks or TASK_FAMILIES))
+            specs += fewshot_trials(teacher, args.scenes, tuple(args.tasks or TASK_FAMILIES), args.first_seed)
         else:
             specs += [{**s, "queries_per_scene": args.queries_per_scene}
-                      for s in language_sessions(teacher, args.scenes)]
+                      for s in language_sessions(teacher, args.scenes, args.first_seed)]
     for teacher in dict.fromkeys(s["teacher"] for s in specs):  # one pipeline config per teacher, in order
         config = dataclasses.replace(base, teacher=teacher)
         mine = [s for s in specs if s["teacher"] == teacher]

@@ -50,19 +50,33 @@ def demo_scenes(task: str) -> list[dict]:
     return [scene_spec(task, s, "demo") for s in DEMO_SEEDS]
 
 
-def fewshot_trials(teacher: str, scenes: int = 10, tasks=TASK_FAMILIES) -> list[dict]:
-    """One spec per (task, test scene)."""
+def _first_index(first_seed: int | None, seed0: int, protocol: str) -> int:
+    """The index of the first test scene: ``first_seed`` less the protocol's first seed (ids and seeds
+    stay one to one, so two seed sets never share a record)."""
+    if first_seed is None:
+        return 0
+    if first_seed < seed0:
+        raise ValueError(f"{protocol} test scene seeds start at {seed0} (below are demo and other scenes), "
+                         f"got first seed {first_seed}")
+    return int(first_seed) - seed0
+
+
+def fewshot_trials(teacher: str, scenes: int = 10, tasks=TASK_FAMILIES, first_seed: int | None = None) -> list[dict]:
+    """One spec per (task, test scene); the test scenes' seeds run from ``first_seed`` (default
+    ``FEWSHOT_SEED0``), the spec id numbering the scene by its seed less ``FEWSHOT_SEED0``."""
+    start = _first_index(first_seed, FEWSHOT_SEED0, "fewshot")
     return [{"id": f"fewshot/{teacher}/{task}/{i:03d}", "protocol": "fewshot", "teacher": teacher,
              "task": task, "scene": scene_spec(task, FEWSHOT_SEED0 + i), "demo_scenes": demo_scenes(task)}
-            for task in tasks for i in range(scenes)]
+            for task in tasks for i in range(start, start + scenes)]
 
 
-def language_sessions(teacher: str, scenes: int = 10) -> list[dict]:
-    """One spec per language scene; its queries are generated from the scene
-    (``language_queries``) when the scene exists, so they are fixed by the seed."""
+def language_sessions(teacher: str, scenes: int = 10, first_seed: int | None = None) -> list[dict]:
+    """One spec per language scene (seeds from ``first_seed``, default ``LANGUAGE_SEED0``); its queries are
+    generated from the scene (``language_queries``) when the scene exists, so they are fixed by the seed."""
+    start = _first_index(first_seed, LANGUAGE_SEED0, "language")
     return [{"id": f"language/{teacher}/{i:03d}", "protocol": "language", "teacher": teacher,
              "scene": scene_spec("language", LANGUAGE_SEED0 + i),
-             "demo_scenes": {t: demo_scenes(t) for t in LANGUAGE_TASKS}} for i in range(scenes)]
+             "demo_scenes": {t: demo_scenes(t) for t in LANGUAGE_TASKS}} for i in range(start, start + scenes)]
 
 
 def _position(obj: dict) -> np.ndarray:

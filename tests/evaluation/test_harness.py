@@ -56,6 +56,25 @@ def test_specs_are_replayable():
     assert len(language_sessions("sim-oracle", scenes=10)) == 10
 
 
+def test_a_second_seed_set_is_other_scenes_with_other_ids(tmp_path, monkeypatch):
+    dev, second = fewshot_trials("rgb", scenes=3), fewshot_trials("rgb", scenes=3, first_seed=1000)
+    assert {s["scene"]["seed"] for s in dev} == {100, 101, 102}
+    assert {s["scene"]["seed"] for s in second} == {1000, 1001, 1002}
+    assert second[0]["id"] == "fewshot/rgb/mug_lip/900" and not {s["id"] for s in dev} & {s["id"] for s in second}
+    assert fewshot_trials("rgb", scenes=2, first_seed=100) == fewshot_trials("rgb", scenes=2)
+    assert [s["scene"]["seed"] for s in language_sessions("sim-oracle", 2, first_seed=700)] == [700, 701]
+    with pytest.raises(ValueError, match="fewshot test scene seeds start at 100"):
+        fewshot_trials("rgb", scenes=1, first_seed=1)
+    from f3rm_drake.cli import main
+
+    seen = []
+    monkeypatch.setattr(harness, "run_sweep", lambda specs, out, config, workers=1: seen.extend(specs) or [])
+    monkeypatch.setattr(harness, "write_tables", lambda *a, **k: "")
+    assert main(["eval", "--protocol", "language", "--teacher", "sim-oracle", "--scenes", "2", "--first-seed", "900",
+                 "--out", str(tmp_path)]) == 0
+    assert [s["scene"]["seed"] for s in seen] == [900, 901]
+
+
 def test_interrupted_sweep_resumes_without_redoing_trials(tmp_path):
     specs = fewshot_trials("density", scenes=2)  # 10 trials
     with pytest.raises(KeyboardInterrupt):
