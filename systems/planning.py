@@ -194,13 +194,6 @@ class ScenePlanner:
     def is_edge_free(self, q1: np.ndarray, q2: np.ndarray) -> bool:
         return bool(self.checker.CheckEdgeCollisionFree(self.full(q1), self.full(q2)))
 
-    def signed_distance(self, q_arm: np.ndarray, finger: float = FINGER_OPEN) -> float:
-        """Smallest robot-environment signed distance (padding excluded) at ``q_arm``."""
-        clearance = self.checker.CalcRobotClearance(self.full(q_arm, finger), 1.0)
-        padding = self.checker.MaybeGetUniformRobotEnvironmentPadding() or 0.0
-        d = clearance.distances()
-        return float(np.min(d)) + padding if len(d) else np.inf
-
     def gripper_pose(self, q_arm: np.ndarray) -> RigidTransform:
         """X_WG at ``q_arm``."""
         self.plant.SetPositions(self._plant_context, self.world.panda, self.full(q_arm))

@@ -44,14 +44,6 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def frame_from_axes(x: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """4x4 pose with x axis ``x`` (normalised), y made orthogonal to it, z = x cross y."""
-    x = np.asarray(x, float) / np.linalg.norm(x)
-    y = np.asarray(y, float) - np.dot(y, x) * x
-    y /= np.linalg.norm(y)
-    return transform(np.column_stack([x, y, np.cross(x, y)]), p)
-
-
 def gripper_pose(approach: np.ndarray, opening: np.ndarray, p: np.ndarray) -> np.ndarray:
     """X_WG of the gripper frame G (z = approach, y = finger opening axis) at ``p``."""
     z = np.asarray(approach, float) / np.linalg.norm(approach)
