@@ -77,7 +77,8 @@ from f3rm_drake.systems.selfie_stick import (
     labels_to_ids,
     robot_bodies,
 )
-from f3rm_drake.systems.world import ARM_DOFS, Q_HOME, add_panda, add_scene, add_world, load_scene_ground_truth
+from f3rm_drake.systems.world import (ARM_DOFS, Q_HOME, WorldLook, add_panda, add_scene, add_world,
+                                     load_scene_ground_truth)
 
 MODES = ("kinematic", "dynamic")
 GROUND_TRUTH_FORMAT, GROUND_TRUTH_VERSION = "f3rm-drake-ground-truth", 1
@@ -213,22 +214,23 @@ def make_control_plant() -> MultibodyPlant:
 
 
 def build_scan_station(scene_dir: str | Path | None, intrinsics: CameraIntrinsics, mode: str = "kinematic",
-                       meshcat: Meshcat | None = None, timing: ScanTiming = ScanTiming()) -> ScanStation:
-    """Builds the scan Diagram for a scene directory (None: table only)."""
+                       meshcat: Meshcat | None = None, timing: ScanTiming = ScanTiming(),
+                       look: WorldLook = WorldLook()) -> ScanStation:
+    """Builds the scan Diagram for a scene directory (None: table only), the world rendered as ``look``."""
     if mode not in MODES:
         raise ValueError(f"unknown scan mode {mode!r}; choose one of {', '.join(MODES)}")
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=timing.time_step, discrete_contact_approximation="lagged"), builder)
     parser = make_parser(plant)
-    world = add_world(plant, parser)
+    world = add_world(plant, parser, look)
     if scene_dir is not None:
         add_scene(plant, parser, Path(scene_dir))
     stick = add_selfie_stick(plant, world.panda, parser)
     plant.Finalize()
     finish_robot_geometry(plant, scene_graph, world.panda, stick)
 
-    sensor = add_stick_camera(builder, plant, scene_graph, stick, intrinsics)
+    sensor = add_stick_camera(builder, plant, scene_graph, stick, intrinsics, look)
     recorder = builder.AddSystem(ImageRecorder())
     builder.Connect(sensor.color_image_output_port(), recorder.get_input_port(0))
     builder.Connect(sensor.depth_image_32F_output_port(), recorder.get_input_port(1))
@@ -428,14 +430,15 @@ def capture_views(station: ScanStation, context, q_views: np.ndarray, mode: str,
 def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS, width: int = DEFAULT_WIDTH,
              height: int = DEFAULT_HEIGHT, mode: str = "kinematic", pose_noise: tuple[float, float] = (0.0, 0.0),
              seed: int = 0, html: str | Path | None = None, path: ScanPathConfig = ScanPathConfig(),
-             overwrite: bool = False, progress: bool = True) -> Path:
+             overwrite: bool = False, progress: bool = True, look: WorldLook = WorldLook()) -> Path:
     """Scans the scene in ``scene_dir`` into the scan directory ``out`` (see module doc).
 
     ``pose_noise = (rotation_deg, translation_m)`` perturbs the written camera
     poses (seeded by ``seed``); the true poses go to ``ground_truth.json``
     under ``cameras.true_X_WC``. ``html``: also write Meshcat's
-    self-contained page (scene, frustums, fused point cloud). Nothing is
-    left at ``out`` when anything fails.
+    self-contained page (scene, frustums, fused point cloud). ``look``: lights, table and background
+    (``world.random_look`` varies them for teacher training data). Nothing is left at ``out`` when
+    anything fails.
     """
     scene_dir, out = Path(scene_dir), Path(out)
     if int(views) < 1:
@@ -454,7 +457,7 @@ def run_scan(scene_dir: str | Path, out: str | Path, views: int = DEFAULT_VIEWS,
     ground_truth = load_scene_ground_truth(scene_dir)
 
     meshcat = workspace_meshcat() if html is not None else None
-    station = build_scan_station(scene_dir, intrinsics, mode, meshcat)
+    station = build_scan_station(scene_dir, intrinsics, mode, meshcat, look=look)
     context = station.diagram.CreateDefaultContext()
     X_desired = helical_scan_poses(views, path)
     q_views = solve_view_configurations(station, context, X_desired, np.asarray(path.center), progress)

@@ -41,7 +41,7 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from f3rm_drake.data.scan import CameraIntrinsics
 from f3rm_drake.systems.drake_models import make_parser
-from f3rm_drake.systems.world import ROBOT_LABEL, render_engine_params, set_render_label
+from f3rm_drake.systems.world import ROBOT_LABEL, WorldLook, render_engine_params, set_render_label
 
 D415_URL = "package://drake_models/realsense2_description/urdf/d415.urdf"
 RENDERER = "f3rm_vtk"
@@ -168,13 +168,13 @@ class _QuietGltfExtensions(logging.Filter):
         return "KHR_texture_basisu" not in record.getMessage()
 
 
-def add_renderer(scene_graph: SceneGraph) -> None:
-    """Adds the headless VTK renderer the scan camera uses (once)."""
+def add_renderer(scene_graph: SceneGraph, look: WorldLook = WorldLook()) -> None:
+    """Adds the headless VTK renderer the scan camera uses (once), lit as ``look`` says."""
     drake_log = logging.getLogger("drake")
     if not any(isinstance(f, _QuietGltfExtensions) for f in drake_log.filters):
         drake_log.addFilter(_QuietGltfExtensions())
     if not scene_graph.HasRenderer(RENDERER):
-        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(render_engine_params()))
+        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(render_engine_params(look)))
 
 
 def render_cameras(intrinsics: CameraIntrinsics) -> tuple[ColorRenderCamera, DepthRenderCamera]:
@@ -192,9 +192,10 @@ def render_cameras(intrinsics: CameraIntrinsics) -> tuple[ColorRenderCamera, Dep
 
 
 def add_stick_camera(builder, plant: MultibodyPlant, scene_graph: SceneGraph, stick: SelfieStick,
-                     intrinsics: CameraIntrinsics) -> RgbdSensor:
-    """An RgbdSensor whose optical frame is C on the stick tip (after ``Finalize``)."""
-    add_renderer(scene_graph)
+                     intrinsics: CameraIntrinsics, look: WorldLook = WorldLook()) -> RgbdSensor:
+    """An RgbdSensor whose optical frame is C on the stick tip (after ``Finalize``), its renderer lit as
+    ``look`` says."""
+    add_renderer(scene_graph, look)
     color, depth = render_cameras(intrinsics)
     sensor = builder.AddSystem(RgbdSensor(plant.GetBodyFrameIdOrThrow(stick.body.index()),
                                           stick.X_SC, color, depth))

@@ -47,10 +47,10 @@ from f3rm_drake.systems.drake_models import ENV_VAR, PANDA_URL, make_parser
 #: 60 robot (arm, hand, selfie stick, camera), 100 and up scene object parts
 #: (defined in ``f3rm_drake.scenes.labels``, re-exported here).
 __all__ = ["ARM_DOFS", "BACKGROUND_LABEL", "FINGER_BODIES", "FINGER_OPEN", "FIRST_OBJECT_LABEL", "HAND_BODIES",
-           "Q_HOME", "ROBOT_LABEL", "TABLE_LABEL", "ObjectAdder", "World", "add_bin", "add_finger_pads",
-           "add_panda", "add_scene", "add_table", "add_world", "body_key", "build_world_plant",
+           "Q_HOME", "ROBOT_LABEL", "TABLE_LABEL", "TABLE_LOOKS", "ObjectAdder", "World", "WorldLook", "add_bin",
+           "add_finger_pads", "add_panda", "add_scene", "add_table", "add_world", "body_key", "build_world_plant",
            "exclude_hand_self_collisions", "free_bodies", "load_scene_ground_truth", "place_objects",
-           "register_labelled_geometry", "render_engine_params", "set_render_label"]
+           "random_look", "register_labelled_geometry", "render_engine_params", "set_render_label"]
 #: Table extent in W: the top face is z = 0.
 TABLE_MIN = np.array([-0.35, -0.75, -0.05])
 TABLE_MAX = np.array([1.05, 0.75, 0.0])
@@ -82,14 +82,51 @@ PAD_MODULUS = 1e7
 PAD_DISSIPATION = 5.0
 
 
-def render_engine_params() -> RenderEngineVtkParams:
+@dataclasses.dataclass(frozen=True)
+class WorldLook:
+    """What cameras see around the scene objects: the key light (world frame, from above), the fill
+    headlight (camera frame), the table texture's mean colour and the background (None: Drake's clear
+    colour). The defaults are the look of every scan; ``random_look`` draws others for teacher training."""
+
+    key_direction: tuple[float, float, float] = (0.3, 0.2, -1.0)
+    key_intensity: float = 1.6
+    key_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    fill_intensity: float = 0.8
+    table_rgb: tuple[float, float, float] = TABLE_TEXTURE_RGB
+    background_rgb: tuple[float, float, float] | None = None
+
+
+#: Table colours ``random_look`` picks from (a few, so their textures are written once each).
+TABLE_LOOKS = (TABLE_TEXTURE_RGB, (0.75, 0.55, 0.38), (0.55, 0.38, 0.25), (0.95, 0.95, 0.93), (0.45, 0.45, 0.47),
+               (0.25, 0.25, 0.27), (0.60, 0.70, 0.80), (0.70, 0.80, 0.65), (0.85, 0.75, 0.60), (0.80, 0.55, 0.55))
+
+
+def random_look(seed: int) -> WorldLook:
+    """A seeded random ``WorldLook``: key light up to 55 deg from vertical at any azimuth, tinted, an
+    exposure gain 0.6-1.4 on both lights, a table colour of ``TABLE_LOOKS``, any background colour."""
+    rng = np.random.default_rng([seed, 0x100C])
+    tilt, azimuth = np.radians(rng.uniform(0, 55)), rng.uniform(0, 2 * np.pi)
+    tint = rng.uniform(0.75, 1.0, 3)
+    gain = rng.uniform(0.6, 1.4)
+    return WorldLook(key_direction=(float(np.sin(tilt) * np.cos(azimuth)), float(np.sin(tilt) * np.sin(azimuth)),
+                                    float(-np.cos(tilt))),
+                     key_intensity=float(1.6 * gain), key_rgb=tuple(float(x) for x in tint / tint.max()),
+                     fill_intensity=float(0.8 * gain * rng.uniform(0.5, 1.2)),
+                     table_rgb=TABLE_LOOKS[int(rng.integers(len(TABLE_LOOKS)))],
+                     background_rgb=tuple(float(x) for x in rng.uniform(0.1, 1.0, 3)))
+
+
+def render_engine_params(look: WorldLook = WorldLook()) -> RenderEngineVtkParams:
     """RenderEngineVtk settings that show the scene's colours: a key light from above
     and a fill headlight (Drake's default single light renders PBR colours dark)."""
     params = RenderEngineVtkParams()
     params.lights = [
-        LightParameter(type="directional", direction=[0.3, 0.2, -1.0], intensity=1.6, frame="world"),
-        LightParameter(type="directional", direction=[0.0, 0.0, 1.0], intensity=0.8, frame="camera"),
+        LightParameter(type="directional", direction=list(look.key_direction), intensity=look.key_intensity,
+                       color=Rgba(*look.key_rgb), frame="world"),
+        LightParameter(type="directional", direction=[0.0, 0.0, 1.0], intensity=look.fill_intensity, frame="camera"),
     ]
+    if look.background_rgb is not None:
+        params.default_clear_color = list(look.background_rgb)
     return params
 
 
@@ -102,8 +139,9 @@ class World:
     table: ModelInstanceIndex
 
 
-def add_table(plant: MultibodyPlant) -> ModelInstanceIndex:
-    """Welds the table box to the world with visual, collision and a render label."""
+def add_table(plant: MultibodyPlant, texture_rgb=TABLE_TEXTURE_RGB) -> ModelInstanceIndex:
+    """Welds the table box to the world with visual, collision and a render label; cameras see a wood
+    texture of mean colour ``texture_rgb``."""
     instance = plant.AddModelInstance("table")
     body = plant.AddRigidBody("table_top", instance)
     size = TABLE_MAX - TABLE_MIN
@@ -113,7 +151,7 @@ def add_table(plant: MultibodyPlant) -> ModelInstanceIndex:
     AddCompliantHydroelasticProperties(resolution_hint=0.05, hydroelastic_modulus=1e7,
                                        properties=proximity)
     register_labelled_geometry(plant, body, RigidTransform(), Box(*size), "table", TABLE_RGBA, TABLE_LABEL,
-                               proximity, diffuse_map=table_texture_file(tuple(size[:2]), TABLE_TEXTURE_RGB))
+                               proximity, diffuse_map=table_texture_file(tuple(size[:2]), texture_rgb))
     return instance
 
 
@@ -155,11 +193,11 @@ def add_panda(plant: MultibodyPlant, parser=None) -> ModelInstanceIndex:
     return panda
 
 
-def add_world(plant: MultibodyPlant, parser=None) -> World:
-    """Adds the Panda and the table to ``plant`` (call before ``Finalize``)."""
+def add_world(plant: MultibodyPlant, parser=None, look: WorldLook = WorldLook()) -> World:
+    """Adds the Panda and the table (its colour ``look.table_rgb``) to ``plant`` (call before ``Finalize``)."""
     parser = parser or make_parser(plant)
     panda = add_panda(plant, parser)
-    table = add_table(plant)
+    table = add_table(plant, look.table_rgb)
     return World(plant, panda, table)
 
 

@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=DEFAULT_HEIGHT, help="scan image height (pixels)")
     parser.add_argument("--from-scans", nargs="+", type=Path, default=None, metavar="SCAN",
                         help="make shards from these existing scans of training scenes instead of scanning")
+    parser.add_argument("--randomise", action="store_true",
+                        help="scene-level randomisation seeded by the scene seed: light direction, colour and "
+                             "exposure, table and background colour (systems.world.random_look), camera height")
     parser.add_argument("--keep-scans", action="store_true", help="keep the scans in <out>/scans/")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -60,19 +63,44 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Camera heights of a randomised scan: the scan path's pass heights plus a uniform offset in this range (m).
+CAMERA_HEIGHT_OFFSET = (-0.05, 0.10)
+
+
+def scene_randomisation(seed: int):
+    """(``WorldLook``, ``ScanPathConfig``, record) of a randomised training scan, drawn from ``seed``."""
+    import dataclasses
+
+    import numpy as np
+
+    from f3rm_drake.scan_path import ScanPathConfig
+    from f3rm_drake.systems.world import random_look
+
+    look = random_look(seed)
+    offset = float(np.random.default_rng([seed, 0xCA3]).uniform(*CAMERA_HEIGHT_OFFSET))
+    path = ScanPathConfig()
+    path = dataclasses.replace(path, heights=tuple(h + offset for h in path.heights))
+    return look, path, {"look": dataclasses.asdict(look), "camera_height_offset": offset}
+
+
 def _scan_and_write(args: argparse.Namespace, name: str, scene: dict, prep) -> None:
-    """Generates and scans training scene ``scene`` in a work directory, then writes its shard."""
+    """Generates and scans training scene ``scene`` in a work directory (randomised with ``--randomise``),
+    then writes its shard (the randomisation recorded in its scene entry)."""
     from f3rm_drake.systems.scan import run_scan
     from f3rm_drake.systems.scene_settle import generate_settled_scene
     from f3rm_drake.teachers.training.data import write_shard
 
     work = Path(tempfile.mkdtemp(dir=args.out, prefix=".work."))
+    options, record = {}, {}
+    if args.randomise:
+        look, path, record = scene_randomisation(scene["seed"])
+        options = {"look": look, "path": path}
     try:
         scene_dir = generate_settled_scene(scene["family"], scene["seed"], num_distractors=scene["num_distractors"],
                                            out_dir=work / "scene", role=scene["role"])
         scan = run_scan(scene_dir, work / "scan", views=args.views, width=args.width, height=args.height,
-                        progress=False)
-        write_shard(scan, args.out, prep, name, scene)
+                        progress=False, **options)
+        write_shard(scan, args.out, prep, name, {**scene, **record})
         if args.keep_scans:
             kept = args.out / "scans" / name
             shutil.rmtree(kept, ignore_errors=True)
