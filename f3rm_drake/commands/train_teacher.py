@@ -18,6 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
     parser.add_argument("--batch-size", type=int, default=d.batch_size, help="images per step")
     parser.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (AdamW)")
+    parser.add_argument("--balance", type=float, default=d.balance,
+                        help="per-description loss weight exponent p (n_k ** -p; 0: every cell weighs the same)")
     parser.add_argument("--seed", type=int, default=d.seed, help="initialisation and batch seed")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CPUs with native bf16)")
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
@@ -41,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     data = TeacherData(args.data)
     if args.overwrite and args.out.exists():
         shutil.rmtree(args.out)
-    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, balance=args.balance, seed=args.seed,
                          bf16=args.bf16, checkpoint_every=args.checkpoint_every)
     metrics = train(data, args.out, config, progress=not args.no_progress)
     last = metrics["history"][-1] if metrics["history"] else {}

@@ -42,6 +42,8 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup: int = 100
+    #: Exponent p of the per-description loss weights n_k ** -p (``objective``; 0: plain mean over cells).
+    balance: float = 0.0
     seed: int = 0
     bf16: bool = False
     checkpoint_every: int = 200
@@ -150,7 +152,7 @@ def train(data: TeacherData, out_dir: str | Path, config: TrainConfig = TrainCon
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
             features = network(normalise(images, preprocessing))
         cells = cell_targets(targets, LSegNet.STRIDE)
-        loss = contrastive_loss(features, text, network.logit_scale, cells)
+        loss = contrastive_loss(features, text, network.logit_scale, cells, config.balance)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
