@@ -1,7 +1,9 @@
-"""``python -m f3rm_drake.bench {scan,teachers,field,registration,grasp,trial,cluster,all} [args]``.
+"""``python -m f3rm_drake.bench {scan,teachers,field,registration,grasp,trial,cluster,all,nerf-peer} [args]``.
 
 Each benchmark module in this package defines ``main(argv) -> int`` and prints
-its numbers (wall time, throughput, peak memory) as a table.
+its numbers (wall time, throughput, peak memory) as a table. ``all`` runs the
+first seven; ``nerf-peer`` (the nerf against nerfstudio's nerfacto, which it
+installs in a venv of its own) needs ``--scan`` and runs only when named.
 """
 
 from __future__ import annotations
@@ -10,17 +12,19 @@ import importlib
 import sys
 
 BENCHES = ["scan", "teachers", "field", "registration", "grasp", "trial", "cluster"]
+#: Benchmarks that ``all`` leaves out.
+NAMED_ONLY = ["nerf-peer", "queries"]
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES + ["all"]:
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES + NAMED_ONLY + ["all"]:
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     names = BENCHES if argv[0] == "all" else [argv[0]]
     rc = 0
     for name in names:
         print(f"== bench {name} ==", flush=True)
-        rc |= importlib.import_module(f"f3rm_drake.bench.{name}").main(argv[1:])
+        rc |= importlib.import_module(f"f3rm_drake.bench.{name.replace('-', '_')}").main(argv[1:])
     return rc
 
 

@@ -25,7 +25,10 @@ from f3rm_drake.data.scan import ScanDataset
 from f3rm_drake.fields.bounded import BoundedField, baseline_feature_dim
 from f3rm_drake.fields.components.encodings import HashEncodingConfig, hash_encoding, resolve_hash_backend
 from f3rm_drake.fields.components.heads import FieldHead, HeadConfig, mlp
-from f3rm_drake.fields.components.rendering import NEAR_PLANE, camera_rays, distortion_loss, seen_cells
+from f3rm_drake.fields.components.proposals import (ProposalConfig, ProposalNetwork, interlevel_loss, packed,
+                                                    propose)
+from f3rm_drake.fields.components.rendering import (NEAR_PLANE, accumulate, camera_rays, composite_weights,
+                                                    distortion_loss, ray_aabb, seen_cells)
 from f3rm_drake.fields.distill import (READBACK_EVERY, DistillTerm, distill, feature_rays, make_optimizer,
                                       surface_samples)
 from f3rm_drake.heap import retained_heap
@@ -49,6 +52,10 @@ class NerfConfig:
     feature_rays_per_batch: int = 4096
     lr: float = 1e-2
     distortion_weight: float = 0.002
+    # Where stage 1 samples its rays: "occupancy" (uniform steps of ``render_samples`` in the occupied cells)
+    # or "proposal" (nerfacto's proposal networks, ``proposal``). Rendering always marches the occupancy grid.
+    sampler: str = "occupancy"
+    proposal: ProposalConfig = dataclasses.field(default_factory=ProposalConfig)
     render_samples: int = 512  # fine samples across the diagonal of the given bounds
     occupancy_resolution: int = 128  # cells along the box's longest side (cubic cells)
     occupancy_every: int = 16
@@ -76,6 +83,10 @@ class NerfConfig:
     def __post_init__(self) -> None:
         if self.background not in ("random", "learned"):
             raise ValueError(f"NerfConfig.background must be 'random' or 'learned', not {self.background!r}")
+        if self.sampler not in ("occupancy", "proposal"):
+            raise ValueError(f"NerfConfig.sampler must be 'occupancy' or 'proposal', not {self.sampler!r}")
+        if isinstance(self.proposal, dict):
+            self.proposal = ProposalConfig(**self.proposal)
 
 
 def cpu_config(max_image_width: int = 160, **overrides: Any) -> NerfConfig:
@@ -292,6 +303,11 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     del masks
     dataset.decoded.clear()  # training reads no files: their memory goes to it
     params = [p for n, p in field.named_parameters() if not n.startswith("feature_head")]
+    proposals = torch.nn.ModuleList(
+        [ProposalNetwork(dataclasses.replace(g, backend=backend), cfg.proposal.hidden_dim, cfg.density_scale)
+         for g in cfg.proposal.grids]).to(device) if cfg.sampler == "proposal" else None
+    if proposals is not None:
+        params += list(proposals.parameters())
     opt = make_optimizer(params, cfg.lr)
     pose_opt = make_optimizer(poses.parameters(), cfg.pose_lr) if cfg.pose_refinement else None
     start = 0
@@ -305,6 +321,8 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
             raise ValueError(f"checkpoint {ckpt} was trained with other settings ({', '.join(changed)}): resume with "
                              "the ones it started with (the same flags), or train afresh without --resume")
         field.load_state_dict(state["field"])
+        if proposals is not None:
+            proposals.load_state_dict(state["proposals"])
         field.occupancy_alpha.copy_(state["occupancy_alpha"])
         poses.load_state_dict(state["poses"])
         opt.load_state_dict(state["opt"])
@@ -326,12 +344,17 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if pose_opt is None:
             X = X.detach()
         o, d, _ = camera_rays(X, intr_s, (cols.float() + 0.5).to(device), (rows.float() + 0.5).to(device))
-        r = field.render_rays(o, d, ("rgb",), return_samples=True)
+        if proposals is None:
+            r = field.render_rays(o, d, ("rgb",), return_samples=True)
+        else:
+            r = _render_proposed(field, proposals, cfg.proposal, o, d, cfg.proposal.anneal(step), gen)
         bg = torch.rand(len(o), 3, generator=gen).to(device) if cfg.background == "random" else \
             torch.sigmoid(field.background)
         rgb = r["rgb"] + (1 - r["accumulation"])[:, None] * bg
         ray_idx, t, weights, delta = r["samples"]
         loss = torch.mean((rgb - target) ** 2)
+        if proposals is not None:
+            loss = loss + cfg.proposal.interlevel_weight * r["interlevel"]
         if cfg.distortion_weight > 0:
             loss = loss + cfg.distortion_weight * distortion_loss(weights, t, delta, ray_idx, len(o), diag)
         opt.zero_grad(set_to_none=True)
@@ -349,6 +372,7 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
         if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
             buf = io.BytesIO()
             torch.save({"step": step + 1, "settings": _resumable_settings(cfg), "field": field.state_dict(),
+                        "proposals": proposals.state_dict() if proposals is not None else None,
                         "occupancy_alpha": field.occupancy_alpha, "poses": poses.state_dict(), "rng": gen.get_state(),
                         "opt": opt.state_dict(), "pose_opt": pose_opt.state_dict() if pose_opt else None}, buf)
             atomic_write_bytes(ckpt, buf.getvalue())
@@ -363,6 +387,32 @@ def train_nerf_field(dataset: ScanDataset, frames: list[int], teacher: str, feat
     if ckpt is not None and ckpt.is_file():
         ckpt.unlink()
     return field
+
+
+def _render_proposed(field: NerfField, proposals: torch.nn.ModuleList, config: ProposalConfig,
+                     origins: torch.Tensor, dirs: torch.Tensor, anneal: float,
+                     generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Training rays rendered at proposal samples (``proposals.propose``) between the near plane and the box's
+    far side: ``rgb``, ``accumulation``, the packed ``samples`` (ray_idx, t, weights, delta) and the
+    ``interlevel`` loss."""
+    n = origins.shape[0]
+    near, far = ray_aabb(origins.detach(), dirs.detach(), field.bounds)
+    near = near.clamp(min=field.near_plane)
+    far = torch.maximum(far, near)  # a ray that misses the box gets empty bins
+
+    def points01(ray_idx: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x01 = field.normalize(origins[ray_idx] + dirs[ray_idx] * t[:, None])
+        return x01, field._inside(x01)
+
+    edges, level_edges, level_weights = propose(proposals, config, points01, near, far, anneal, generator)
+    ray_idx, t, delta = packed(edges)
+    x01, inside = points01(ray_idx, t)
+    sigma, rgb = field._density_and_color(x01)
+    weights = composite_weights(torch.where(inside, sigma, torch.zeros_like(sigma)), delta, ray_idx, n)
+    return {"rgb": accumulate(weights, rgb, ray_idx, n),
+            "accumulation": torch.zeros(n, device=origins.device).index_add(0, ray_idx, weights),
+            "samples": (ray_idx, t, weights, delta),
+            "interlevel": interlevel_loss(edges, weights.view(n, -1), level_edges, level_weights)}
 
 
 def _resumable_settings(cfg: NerfConfig) -> dict[str, Any]:
