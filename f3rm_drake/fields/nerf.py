@@ -1,7 +1,8 @@
 """The ``nerf`` field: a hash-grid RGB NeRF (nerfacto-like), then a distilled feature field.
 
 Stage 1 fits density and colour to the scan's unmasked pixels (4096 rays per batch, Adam
-lr 1e-2, distortion loss, an occupancy grid for empty-space skipping, optional
+lr 1e-2, distortion loss, an occupancy grid for empty-space skipping (or, with
+``sampler="proposal"``, nerfacto's proposal networks to place the training samples), optional
 SO3xR3 camera refinement for scans without depth; ``train_field`` registers a scan
 with depth before). Stage 2 freezes the geometry and distils the teacher
 into the feature head with one ray per feature cell (the intrinsics rescaled to
