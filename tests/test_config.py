@@ -16,7 +16,7 @@ def test_the_pipeline_defaults_are_the_evaluations_inference_settings():
     search = dict(max_poses=256, min_poses=64, rotations_per_voxel=32, ranking="geometric")
     assert config.fewshot == InferenceConfig(**search)
     assert config.language == preset("paper-language", **search, steps=60, language_focus=0.1, relations=True,
-                                     retrieval="fit")
+                                     retrieval="fit", screen_points=25, search_threads=2)
     assert preset("paper-language") == InferenceConfig(steps=200, lr=2e-3, max_poses=128, min_poses=32,
                                                        collision_before_optimisation=True,
                                                        collision_include_fingers=False)

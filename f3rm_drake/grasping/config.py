@@ -81,6 +81,10 @@ class InferenceConfig:
     rotations_per_voxel: int = 8
     #: Proposals optimised (the best by cost); sized to a 2-core CPU (the public code optimises all, >= 2048).
     max_poses: int = 256
+    #: Proposals first scored at this many of the query points, the best ``screen_keep`` then at all (None: all
+    #: at all).
+    screen_points: int | None = None
+    screen_keep: int = 1024
     #: Adam steps.
     steps: int = 50
     #: Adam learning rate.
@@ -132,6 +136,8 @@ class InferenceConfig:
     retrieval: str = "text"
     #: Language, ``retrieval="fit"``: tasks searched.
     retrieval_candidates: int = 4
+    #: Language: tasks searched at once (threads); each search is independent, so the poses do not depend on it.
+    search_threads: int = 1
     #: Language: propose only from voxels within this fraction of the query-cosine range below the best (None: all).
     language_focus: float | None = None
     #: Language: search "A next to / beside / near B" as A, proposing on the piece of A nearest to B.
@@ -152,6 +158,8 @@ class InferenceConfig:
         lo, hi = np.asarray(self.workspace[0]), np.asarray(self.workspace[1])
         if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
             raise ValueError(f"workspace must be (min xyz, max xyz) with min < max, got {self.workspace}")
+        if self.search_threads < 1:
+            raise ValueError(f"search_threads must be >= 1, got {self.search_threads}")
         if self.retrieval not in RETRIEVAL_METHODS or self.retrieval_candidates < 1:
             raise ValueError(f"retrieval must be one of {RETRIEVAL_METHODS} with retrieval_candidates >= 1, got "
                              f"{self.retrieval!r} / {self.retrieval_candidates}")
@@ -159,6 +167,9 @@ class InferenceConfig:
             raise ValueError(f"language_focus must be None or in [0, 1], got {self.language_focus}")
         if self.relation_radius <= 0:
             raise ValueError(f"relation_radius must be > 0 m, got {self.relation_radius}")
+        if self.screen_points is not None and (self.screen_points < 1 or self.screen_keep < 1):
+            raise ValueError(f"screen_points must be None or >= 1 and screen_keep >= 1, got {self.screen_points} / "
+                             f"{self.screen_keep}")
         if self.ranking not in RANKINGS:
             raise ValueError(f"ranking must be one of {RANKINGS}, got {self.ranking!r}")
         g = self.geometry
@@ -183,10 +194,10 @@ PRESETS: dict[str, dict] = {
     # The evaluation pipeline's few-shot inference: 32 rotations per voxel, the best 256 optimised, ranked with the
     # grasp geometry (docs/grasping.md).
     "fewshot": _PIPELINE_POSE_SEARCH,
-    # The evaluation pipeline's language inference: that search, 60 steps, focus, relations, retrieval by fit
-    # (docs/evaluation.md).
+    # The evaluation pipeline's language inference: that search, 60 steps, focus, relations, retrieval by fit, the
+    # proposals screened at a quarter of the query points, two tasks searched at once (docs/evaluation.md).
     "language": {**_PAPER_LANGUAGE, **_PIPELINE_POSE_SEARCH, "steps": 60, "language_focus": 0.1, "relations": True,
-                 "retrieval": "fit"},
+                 "retrieval": "fit", "screen_points": 25, "search_threads": 2},
 }
 
 

@@ -12,6 +12,7 @@ they come first when the best demo pose does not hold it (``grasping.refinement`
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 from typing import Callable, Sequence
 
@@ -140,6 +141,29 @@ def _search(run: InferenceRun, grid: VoxelGrid, task: Task, q: torch.Tensor, sta
     return _Search(t, R, costs, qp, exact, free_grasps(run, t, R, costs))
 
 
+def _search_tasks(run: InferenceRun, grid: VoxelGrid, tasks: list[Task], q: torch.Tensor, starts: torch.Tensor,
+                  s_q: torch.Tensor) -> tuple[list[tuple[Task, _Search, dict]], dict[str, dict] | None]:
+    """Each of ``tasks``' search with its counts, and None or, with ``search_threads`` > 1, each task's stage
+    times: then the searches run that many at once (torch releases the GIL; each search reads the field and
+    writes only its own state) and their wall time goes to ``timings["search"]``."""
+    threads = min(run.cfg.search_threads, len(tasks))
+    if threads == 1:
+        shared_counts, searched = dict(run.counts), []
+        for task in tasks:
+            run.counts = dict(shared_counts)
+            searched.append((task, _search(run, grid, task, q, starts, s_q), run.counts))
+        return searched, None
+
+    def search(task: Task) -> tuple[Task, _Search, InferenceRun]:
+        sub = run.fork()
+        return task, _search(sub, grid, task, q, starts, s_q), sub
+
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        searched = list(pool.map(search, tasks))
+    run.lap("search")
+    return [(task, found, sub.counts) for task, found, sub in searched], {t.name: sub.timings for t, _, sub in searched}
+
+
 def _on_target(run: InferenceRun, grasps: list[dict], mask: TargetMask) -> None:
     """Marks each of ``grasps`` "on_target" when both its pads' contacts lie on the selected object."""
     if not grasps:
@@ -232,12 +256,11 @@ def infer_language(field: FeatureField, tasks: Sequence[Task], query: str,
         run.counts["focus_voxels"] = len(starts)
     target_index = start_index[torch.argmax(s_start)]  # the selected object: the piece of this voxel
 
-    shared_counts, searched = dict(run.counts), []
-    for task in candidates:
-        run.counts = dict(shared_counts)
-        searched.append((task, _search(run, grid, task, q, starts, s_q), run.counts))
+    searched, task_timings = _search_tasks(run, grid, candidates, q, starts, s_q)
     if cfg.retrieval == "fit":
         result.retrieval["fit"] = {t.name: (s.grasps[0]["cost"] if s.grasps else None) for t, s, _ in searched}
+    if task_timings is not None:
+        result.retrieval["search_timings"] = task_timings
     fitted = [s for s in searched if s[1].grasps]
     task, search, run.counts = min(fitted, key=lambda s: s[1].grasps[0]["cost"]) if fitted else searched[0]
     result.task, result.teacher = task.name, task.teacher

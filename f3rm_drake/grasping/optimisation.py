@@ -22,10 +22,12 @@ CostFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 @dataclasses.dataclass
 class Cost:
-    """A pose cost and where it reads f_alpha: ``cache`` (the cost given in its basis) or, when None, the field."""
+    """A pose cost, where it reads f_alpha (``cache``, the cost given in its basis, or, when None, the field) and
+    ``at(idx)``: the same cost over the query points ``idx`` alone."""
 
     fn: CostFn
-    cache: FeatureCache | None = None
+    cache: FeatureCache | None
+    at: Callable[[torch.Tensor], "Cost"]
 
 
 def pose_cost(Z: torch.Tensor, cache: FeatureCache | None = None) -> Cost:
@@ -36,7 +38,7 @@ def pose_cost(Z: torch.Tensor, cache: FeatureCache | None = None) -> Cost:
     def cost(fa: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         norm = ((fa * fa).sum((1, 2)) + residual.sum(1)).clamp_min(1e-12).sqrt()
         return -(fa * Zs).sum((1, 2)) / (norm * Z_norm + 1e-8)
-    return Cost(cost, cache)
+    return Cost(cost, cache, lambda idx: pose_cost(Z[idx], cache))
 
 
 def language_cost(Z: torch.Tensor, q: torch.Tensor, s_min, s_range, cache: FeatureCache | None = None) -> Cost:
@@ -47,7 +49,7 @@ def language_cost(Z: torch.Tensor, q: torch.Tensor, s_min, s_range, cache: Featu
     def cost(fa: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         c_q = torch.nn.functional.cosine_similarity(fa.mean(1), qs[None], dim=1)
         return (1 + (c_q - s_min) / s_range).clamp_min(0) * pose(fa, residual)
-    return Cost(cost, cache)
+    return Cost(cost, cache, lambda idx: language_cost(Z[idx], q, s_min, s_range, cache))
 
 
 def _sample(run: InferenceRun, cache: FeatureCache | None, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -88,14 +88,23 @@ def build_cache(run: InferenceRun, grid: VoxelGrid, vectors: torch.Tensor) -> Fe
 def propose(run: InferenceRun, voxels: torch.Tensor, query_points: torch.Tensor, cost: Cost
             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``rotations_per_voxel`` random rotations per voxel, raised above the floor and scored; the best
-    ``max_poses`` (whose hand is free with ``collision_before_optimisation``) as (t, R0, cost)."""
+    ``max_poses`` (whose hand is free with ``collision_before_optimisation``) as (t, R0, cost).
+
+    With ``screen_points``, all are first scored at that many of the query points and only the best
+    ``screen_keep`` scored at all of them."""
     cfg = run.cfg
     gen = torch.Generator().manual_seed(cfg.seed)
     n_r = cfg.rotations_per_voxel
     R0 = uniform_rotations(len(voxels) * n_r, gen).to(run.device, run.dtype)
     t = lifted(cfg, voxels.repeat_interleave(n_r, dim=0), R0)
-    scores = evaluate(run, t, R0, torch.zeros_like(t), query_points, cost, backward=False)
     run.counts["proposals"] = len(t)
+    if cfg.screen_points is not None and cfg.screen_points < len(query_points) and len(t) > cfg.screen_keep:
+        idx = torch.linspace(0, len(query_points) - 1, cfg.screen_points, device=query_points.device).round().long()
+        coarse = evaluate(run, t, R0, torch.zeros_like(t), query_points[idx], cost.at(idx), backward=False)
+        screened = torch.argsort(coarse, stable=True)[:cfg.screen_keep]
+        t, R0 = t[screened], R0[screened]
+        run.counts["proposals_screened"] = len(t)
+    scores = evaluate(run, t, R0, torch.zeros_like(t), query_points, cost, backward=False)
     order = torch.argsort(scores, stable=True)
     if cfg.collision_before_optimisation:  # as the public code
         free, run.counts["proposals_checked"], run.counts["proposals_below_floor"] = free_poses(

@@ -25,6 +25,13 @@ class InferenceRun:
         self.counts: dict[str, int] = {}
         self._t = time.perf_counter()
 
+    def fork(self) -> "InferenceRun":
+        """A run over the same field and config with a copy of the counts so far, no timings, its clock at now
+        (for a search that runs beside others)."""
+        other = InferenceRun(self.field, self.cfg)
+        other.device, other.dtype, other.counts = self.device, self.dtype, dict(self.counts)
+        return other
+
     def lap(self, stage: str) -> None:
         """Adds the time since the last lap to ``timings[stage]``."""
         if self.device.type == "cuda":  # the stage's queued kernels are its time, not the next stage's

@@ -7,12 +7,13 @@ the workspace voxels (the paper's own discretisation, delta = voxel size)
 projected onto a small orthonormal basis V that contains the task embedding's
 rows (and the text query), so <f_alpha, Z_i> is exact up to interpolation,
 plus the residual energy |f_alpha|^2 - |V^T f_alpha|^2 so norms stay right.
-Free-space voxels are not stored (f_alpha ~ 0 there).
+Free-space voxels read as zero (f_alpha ~ 0 there).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 
 def trilinear_corners(x: torch.Tensor, origin: torch.Tensor, spacing: torch.Tensor, shape: torch.Tensor
@@ -55,9 +56,12 @@ class FeatureCache:
     """f_alpha of the workspace voxels projected onto ``basis``, read back by trilinear interpolation.
 
     ``origin`` (3,), ``spacing`` (scalar), ``shape`` (3,) define the voxel
-    centres; ``index`` (prod(shape),) maps a voxel to its row in ``table``
-    (row 0 = zero, for free space); ``table`` (n + 1, r + 1) holds V^T f_alpha
-    and the residual energy.
+    centres; ``voxel_ids`` (n,) are the flat (x-major) indices of the voxels of ``fa`` (n, D). The
+    cache holds V^T f_alpha and the residual energy on the dense box of nodes around those voxels
+    (``volume`` (1, r + 1, X, Y, Z), zero on its faces and wherever no voxel is given) and reads it
+    with ``grid_sample``, one fused kernel, faster than gathering 8 rows per point
+    (docs/notes/2026-12-21-inference-time.md); points outside the grid read zero, as by
+    :func:`trilinear_corners`.
     """
 
     def __init__(self, origin, spacing: float, shape, voxel_ids: torch.Tensor, fa: torch.Tensor,
@@ -69,13 +73,23 @@ class FeatureCache:
         self.basis = basis
         proj = fa @ basis
         residual = ((fa * fa).sum(1) - (proj * proj).sum(1)).clamp_min(0)
-        self.table = torch.cat([torch.zeros(1, basis.shape[1] + 1, device=device, dtype=dtype),
-                                torch.cat([proj, residual[:, None]], 1)])
-        self.index = torch.zeros(int(self.shape.prod()), dtype=torch.long, device=device)
-        self.index[voxel_ids] = torch.arange(1, len(voxel_ids) + 1, device=device)
+        values = torch.cat([proj, residual[:, None]], 1)
+        ijk = torch.stack(torch.unravel_index(voxel_ids.to(device), tuple(self.shape.tolist())), 1) \
+            if len(voxel_ids) else torch.zeros(1, 3, dtype=torch.long, device=device)
+        self.box_lo, box_hi = ijk.min(0).values - 1, ijk.max(0).values + 1  # the box's nodes, a zero node around
+        size = (box_hi - self.box_lo + 1).tolist()
+        volume = torch.zeros(*size, values.shape[1], device=device, dtype=dtype)
+        if len(voxel_ids):
+            volume[tuple((ijk - self.box_lo).T)] = values
+        # grid_sample's axes are (W, H, D) = the box's (z, y, x); align_corners maps -1 / 1 to its end nodes.
+        self.volume = volume.permute(3, 0, 1, 2)[None].contiguous()
+        self._scale = 2 / (torch.as_tensor(size, device=device, dtype=dtype) - 1)
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(projected f_alpha (N, r), residual energy (N,)) at points ``x`` (N, 3)."""
-        idx, w = trilinear_corners(x, self.origin, self.spacing, self.shape)
-        out = interpolate(self.table, self.index[idx], w)
+        u = (x - self.origin) / self.spacing
+        inside = ((u >= 0) & (u <= self.shape - 1)).all(-1, keepdim=True)
+        g = ((u - self.box_lo) * self._scale - 1).flip(-1)
+        out = F.grid_sample(self.volume, g.reshape(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
+                            align_corners=True).reshape(self.volume.shape[1], -1).T * inside
         return out[:, :-1], out[:, -1]
