@@ -1,9 +1,12 @@
-"""``python -m f3rm_drake.bench {scan,teachers,field,registration,grasp,trial,cluster,all,nerf-peer} [args]``.
+"""``python -m f3rm_drake.bench {scan,teachers,field,registration,grasp,trial,cluster,all,nerf-peer,queries,
+segmentation} [args]``.
 
 Each benchmark module in this package defines ``main(argv) -> int`` and prints
 its numbers (wall time, throughput, peak memory) as a table. ``all`` runs the
-first seven; ``nerf-peer`` (the nerf against nerfstudio's nerfacto, which it
-installs in a venv of its own) needs ``--scan`` and runs only when named.
+first seven. The others run only when named: ``nerf-peer`` (the nerf against
+nerfstudio's nerfacto, which it installs in a venv of its own; needs ``--scan``),
+``queries`` (inference time per query on the evaluation's own scans) and
+``segmentation`` (a teacher's text segmentation, 2D and 3D).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import sys
 
 BENCHES = ["scan", "teachers", "field", "registration", "grasp", "trial", "cluster"]
 #: Benchmarks that ``all`` leaves out.
-NAMED_ONLY = ["nerf-peer", "queries"]
+NAMED_ONLY = ["nerf-peer", "queries", "segmentation"]
 
 
 def main(argv: list[str]) -> int:
