@@ -54,6 +54,20 @@ def _boundary_cosine(field, dataset, frames, features) -> float | None:
     return float(torch.cat(cos).mean()) if cos else None
 
 
+def nerf_overrides(items: list[str]) -> dict:
+    """``FIELD=VALUE`` strings (a JSON value, or a bare string) as ``NerfConfig`` overrides."""
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in {f.name for f in dataclasses.fields(NerfConfig)} or not value:
+            raise SystemExit(f"--nerf-set {item!r}: expected FIELD=VALUE with a NerfConfig field")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:  # a bare string, e.g. sampler=proposal
+            out[key] = value
+    return out
+
+
 def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
     """nerf at a reduced resolution: s per step, held-out metrics every ``--nerf-eval-every`` steps
     (first step / training seconds at which each target is met), then the feature stage."""
@@ -61,15 +75,7 @@ def _bench_nerf(args, dataset: ScanDataset, features, tmp: Path) -> dict:
         dataset, features = ScanDataset.load(args.nerf_scan), None
     train, held = split_frames(len(dataset))
     steps = args.nerf_steps
-    overrides = dict(steps=steps, feature_steps=max(steps // 2, 1))
-    for item in args.nerf_set:
-        key, _, value = item.partition("=")
-        if key not in {f.name for f in dataclasses.fields(NerfConfig)} or not value:
-            raise SystemExit(f"--nerf-set {item!r}: expected FIELD=VALUE with a NerfConfig field")
-        try:
-            overrides[key] = json.loads(value)
-        except ValueError:  # a bare string, e.g. background=learned
-            overrides[key] = value
+    overrides = dict(steps=steps, feature_steps=max(steps // 2, 1), **nerf_overrides(args.nerf_set))
     cfg = device_config(args.device, args.nerf_width, **overrides)
     eval_width = max(dataset.intrinsics.width // 2, 1)  # every 2nd pixel
     clock = {"train": 0.0, "last": time.perf_counter()}

@@ -246,24 +246,6 @@ class _Done(Exception):
     """Stops the nerf's training once both scoring points are passed."""
 
 
-def nerf_overrides(items: list[str]) -> dict:
-    """``FIELD=VALUE`` strings (a JSON value, or a bare string) as ``NerfConfig`` overrides."""
-    import dataclasses
-
-    from f3rm_drake.fields.nerf import NerfConfig
-
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        if key not in {f.name for f in dataclasses.fields(NerfConfig)} or not value:
-            raise SystemExit(f"--nerf-set {item!r}: expected FIELD=VALUE with a NerfConfig field")
-        try:
-            out[key] = json.loads(value)
-        except ValueError:  # a bare string, e.g. sampler=proposal
-            out[key] = value
-    return out
-
-
 def run_nerf(dataset, train: list[int], held: list[int], steps: int, seconds: float, rays: int,
              overrides: dict | None = None) -> list[dict]:
     """Trains the nerf (the CPU defaults with ``overrides``, ``rays`` a step, no feature stage) until it has
@@ -327,6 +309,7 @@ def main(argv: list[str]) -> int:
 
     from f3rm_drake.bench.common import print_table
     from f3rm_drake.data.scan import ScanDataset
+    from f3rm_drake.bench.field import nerf_overrides
     from f3rm_drake.fields.nerf import nerf_box, default_config
     from f3rm_drake.fields.training import evaluate_field, field_bounds, split_frames
 
