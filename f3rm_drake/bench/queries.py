@@ -25,10 +25,10 @@ from f3rm_drake.bench.common import print_table
 
 
 def _rows(args, config) -> list[dict]:
-    from f3rm_drake.evaluation.harness import ensure_scan
+    from f3rm_drake.evaluation.harness import ensure_demo_task, ensure_scan
     from f3rm_drake.evaluation.protocols import (LANGUAGE_TASKS, fewshot_trials, language_queries,
                                                  language_sessions)
-    from f3rm_drake.systems.pipeline import StageTimes, demo_task, infer_demo_grasps, infer_text_grasps
+    from f3rm_drake.systems.pipeline import StageTimes, infer_demo_grasps, infer_text_grasps
     from f3rm_drake.systems.station import TrialScene
     from f3rm_drake.teachers import get_text_encoder
 
@@ -45,8 +45,7 @@ def _rows(args, config) -> list[dict]:
         encoder = get_text_encoder(config.teacher, device=config.device)
         for spec in language_sessions(config.teacher, scenes=args.scenes, first_seed=args.first_seed):
             scan, field = ensure_scan(spec["scene"], args.out, config, times)
-            tasks = [demo_task(t, [ensure_scan(d, args.out, config, times)[0] for d in spec["demo_scenes"][t]],
-                               config, times) for t in LANGUAGE_TASKS]
+            tasks = [ensure_demo_task(t, spec["demo_scenes"][t], args.out, config, times) for t in LANGUAGE_TASKS]
             seed = spec["scene"]["seed"]
             for q in language_queries(TrialScene.from_directory(scan).ground_truth, seed=seed):
                 timed(f"{seed} {q['query']}", lambda: infer_text_grasps(field, tasks, q["query"], config, times,
@@ -54,8 +53,7 @@ def _rows(args, config) -> list[dict]:
     else:
         for spec in fewshot_trials(config.teacher, scenes=args.scenes, first_seed=args.first_seed):
             _, field = ensure_scan(spec["scene"], args.out, config, times)
-            task = demo_task(spec["task"], [ensure_scan(d, args.out, config, times)[0] for d in spec["demo_scenes"]],
-                             config, times)
+            task = ensure_demo_task(spec["task"], spec["demo_scenes"], args.out, config, times)
             timed(f"{spec['scene']['seed']} {spec['task']}", lambda: infer_demo_grasps(field, task, config, times))
     return rows
 

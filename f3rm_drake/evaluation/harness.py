@@ -140,11 +140,24 @@ def ensure_scene(spec: dict, out: Path) -> Path:
 
 def ensure_scan(spec: dict, out: Path, config, times):
     """Scene, scan and field of a scene spec (each made once); returns (scan dir, field)."""
-    from f3rm_drake.systems.pipeline import learn_field, scan_scene
+    from f3rm_drake.systems.pipeline import learn_field
 
-    scene = ensure_scene(spec, out)
-    scan = scan_scene(scene, Path(out) / "scans" / scene_name(spec), config, times)
+    scan = _ensure_scan_dir(spec, out, config, times)
     return scan, learn_field(scan, config, times)
+
+
+def _ensure_scan_dir(spec: dict, out: Path, config, times) -> Path:
+    from f3rm_drake.systems.pipeline import scan_scene
+
+    return scan_scene(ensure_scene(spec, out), Path(out) / "scans" / scene_name(spec), config, times)
+
+
+def ensure_demo_task(task: str, demo_specs: list[dict], out: Path, config, times):
+    """The task embedding of ``task`` from the demo scene specs (each scanned once; ``demo_task`` reads their
+    fields)."""
+    from f3rm_drake.systems.pipeline import demo_task
+
+    return demo_task(task, [_ensure_scan_dir(d, out, config, times) for d in demo_specs], config, times)
 
 
 def _base_record(spec: dict, config: PipelineConfig | None) -> dict:
@@ -154,12 +167,11 @@ def _base_record(spec: dict, config: PipelineConfig | None) -> dict:
 
 def run_fewshot_trial(spec: dict, out: Path, config) -> dict:
     """Scan + field of the test scene, task from the two demo scenes, infer, execute."""
-    from f3rm_drake.systems.pipeline import StageTimes, demo_task, execute, infer_demo_grasps
+    from f3rm_drake.systems.pipeline import StageTimes, execute, infer_demo_grasps
 
     times = StageTimes()
     scan, field = ensure_scan(spec["scene"], out, config, times)
-    demo_scans = [ensure_scan(d, out, config, times)[0] for d in spec["demo_scenes"]]
-    task = demo_task(spec["task"], demo_scans, config, times)
+    task = ensure_demo_task(spec["task"], spec["demo_scenes"], out, config, times)
     result = infer_demo_grasps(field, task, config, times)
     outcome = execute(scan, result, spec["task"], config, times)
     return {**_base_record(spec, config), "success": outcome.success, "reason": outcome.reason,
@@ -174,13 +186,12 @@ def run_language_session(spec: dict, out: Path, config) -> dict:
     A query succeeds when its target was lifted and held (any part, unless the
     query names one: ``judged_task``) and then lies in the bin (paper Sec. 4.3)."""
     from f3rm_drake.systems.execution import Trial, TrialScene
-    from f3rm_drake.systems.pipeline import StageTimes, demo_task, infer_text_grasps
+    from f3rm_drake.systems.pipeline import StageTimes, infer_text_grasps
     from f3rm_drake.teachers import get_text_encoder
 
     times = StageTimes()
     scan, field = ensure_scan(spec["scene"], out, config, times)
-    tasks = [demo_task(t, [ensure_scan(d, out, config, times)[0] for d in spec["demo_scenes"][t]], config, times)
-             for t in LANGUAGE_TASKS]
+    tasks = [ensure_demo_task(t, spec["demo_scenes"][t], out, config, times) for t in LANGUAGE_TASKS]
     scene = TrialScene.from_directory(scan)
     queries = language_queries(scene.ground_truth, spec.get("queries_per_scene", 5), spec["scene"]["seed"])
     encoder = get_text_encoder(config.teacher, device=config.device)
